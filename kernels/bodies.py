@@ -30,8 +30,10 @@ class Clumps(clump.ClumpFields):
 
 @ti.data_oriented
 class BodySteps:
-    """The per-step body work as two kernels without field arguments (launch cost: a kernel
-    with many field arguments costs more to launch in Python than 11 fibre spheres to compute).
+    """The per-step body work. The engine's step kernel calls `forces_func` and
+    `integrate_func` inside its own launch (`kernels.engine.Engine.body_steps`): a kernel launch
+    costs ~0.1 ms in Python here, more than the work of a few hundred clump spheres. The kernels
+    `fibre_forces` and `clumps` run the same functions alone (the engine's timing mode).
 
     Parameters
     ----------
@@ -45,13 +47,18 @@ class BodySteps:
         self.cf = cf
         self.bf = bf
         self.g = ti.Vector.field(3, ti.f64, shape=())
+        self.alpha = ti.field(ti.f64, shape=())
 
     def set_gravity(self, g):
         """Gravitational acceleration [m/s^2] used for clumps and fibre local damping."""
         self.g[None] = [float(v) for v in g]
 
-    @ti.kernel
-    def fibre_forces(self, n: ti.i32, dt: ti.f64, alpha: ti.f64):
+    def set_local_damping(self, alpha):
+        """Cundall's local damping coefficient alpha [-] of fibre spheres (0: off)."""
+        self.alpha[None] = float(alpha)
+
+    @ti.func
+    def forces_func(self, n, dt):
         """Step (c) for fibres: cut bonds of frozen spheres (module docstring), add bond loads
         (`kernels.bond.bond_forces_func`), then local damping when alpha > 0."""
         s = self.s
@@ -66,6 +73,7 @@ class BodySteps:
                     bf.broken[b] = 2
         bond.bond_forces_func(bf, s.pos, s.vel, s.omega, s.radius, s.inv_mass, s.force, s.torque,
                               dt)
+        alpha = self.alpha[None]
         if alpha > 0.0:
             g = self.g[None]
             for i in range(n):
@@ -77,9 +85,17 @@ class BodySteps:
                     t = s.torque[i]
                     s.torque[i] = t - alpha * ti.abs(t) * ti.math.sign(s.omega[i])
 
-    @ti.kernel
-    def clumps(self, dt: ti.f64):
+    @ti.func
+    def integrate_func(self, dt):
         """Steps (d)+(e) for clumps: `kernels.clump.clump_step` (order 2) with gravity at the
         centre of mass."""
         s = self.s
         clump.clump_step(self.cf, s.pos, s.vel, s.omega, s.force, s.torque, dt, self.g[None], 2)
+
+    @ti.kernel
+    def fibre_forces(self, n: ti.i32, dt: ti.f64):
+        self.forces_func(n, dt)
+
+    @ti.kernel
+    def clumps(self, dt: ti.f64):
+        self.integrate_func(dt)

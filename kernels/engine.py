@@ -7,14 +7,16 @@ Integration contract (shared with the clump and bond kernels, ``kernels/clump.py
         on sphere i and their torques about i's centre (sphere-sphere from the CSR list, gathered
         from both sides, and deck plates/walls). No float atomics: results do not depend on the
         thread count.
-(c)     ``force_hooks``: callables ``hook(engine, t, dt)`` that *add* into force/torque
-        (bond forces of fibres go here).   <-- BOND CALL POINT
+(c)     bond forces of fibres (``body_steps.forces_func``) and ``force_hooks``: callables
+        ``hook(engine, t, dt)``, *add* into force/torque.   <-- BOND CALL POINT
 (d)+(e) ``integrate``: semi-implicit Euler for free spheres (body < 0, inv_mass > 0):
         v += (F/m + g) dt, x += v dt, w += T/I dt. Gravity is applied as an acceleration by each
         integrator, because the member masses of an overlapping clump do not add up to the
         clump's mass. Spheres with body >= 0 are skipped here:
-        ``integrate_hooks`` (``hook(engine, t, dt)``) gather member forces to the body,
-        integrate it (adding g) and scatter member pos/vel/omega.
+        clumps (``body_steps.integrate_func``) and ``integrate_hooks`` (``hook(engine, t, dt)``)
+        gather member forces to the body, integrate it (adding g) and scatter member
+        pos/vel/omega. ``body_steps`` runs inside the one step kernel launch; hooks are
+        Python callables between separate launches.
         After the hooks, the engine tracks member displacements for the Verlet rebuild.
         <-- CLUMP CALL POINT
 Spatial re-sort: with clumps or fibres present the arrays are re-sorted only if
@@ -105,6 +107,10 @@ class Engine:
         self.resort_every = int(resort_every)
         self.force_hooks = []
         self.integrate_hooks = []
+        # clump and fibre work inside the step kernel (kernels.bodies.BodySteps, or None), and
+        # host callbacks hook(engine, t, dt) after each step (e.g. splitting broken fibres)
+        self.body_steps = None
+        self.step_hooks = []
         # hook(engine, new_index) after a spatial re-sort: new_index[old] = new sphere index
         # (e.g. kernels.clump.remap_clumps / kernels.bond remap)
         self.permute_hooks = []
@@ -460,12 +466,21 @@ class Engine:
     def _step(self, n: ti.i32, dt: ti.f64, th0: ti.f64, th1: ti.f64, th2: ti.f64, u0: ti.f64,
               u1: ti.f64, u2: ti.f64, du0: ti.f64, du1: ti.f64, du2: ti.f64, w0: ti.f64,
               w1: ti.f64, w2: ti.f64, nbr: ti.template(), hist: ti.template(),
-              integrate: ti.template(), cohesion: ti.template()) -> ti.f64:
+              integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
+              clumps: ti.template()) -> ti.f64:
         # serial part: the deck pose, once per step
         self._set_pose(th0, th1, th2, u0, u1, u2, du0, du1, du2, w0, w1, w2)
         self._contact_loop(n, dt, nbr, hist, cohesion)
         if ti.static(integrate):
+            # the order of the integration contract: (c) bonds, (d)+(e) spheres, then clumps
+            # body_steps is read at compile time; it is set once, before the first step that
+            # has bonds or clumps (the flags are part of the compiled kernel's key)
+            if ti.static(bonds):
+                self.body_steps.forces_func(n, dt)
             self._integrate_loop(n, dt)
+            if ti.static(clumps):
+                self.body_steps.integrate_func(dt)
+                self._track_loop(n)
         return self.nb.max_disp2[None]
 
     @ti.func
@@ -519,13 +534,18 @@ class Engine:
         self._integrate_loop(n, dt)
         return self.nb.max_disp2[None]
 
-    @ti.kernel
-    def _track_members(self, n: ti.i32) -> ti.f64:
+    @ti.func
+    def _track_loop(self, n):
+        """Largest displacement of clump members since the list build (the Verlet criterion)."""
         s = self.state
         for i in range(n):
             if s.alive[i] and s.body[i] >= 0:
                 d = s.pos[i] - self.nb.x_ref[i]
                 ti.atomic_max(self.nb.max_disp2[None], d.dot(d))
+
+    @ti.kernel
+    def _track_members(self, n: ti.i32) -> ti.f64:
+        self._track_loop(n)
         return self.nb.max_disp2[None]
 
     @ti.kernel
@@ -596,8 +616,9 @@ class Engine:
         """Advance the state by one step dt [s] from time t [s] with the current deck pose, or
         with ``pose`` = 12 floats (theta, u, du, w) for this step.
 
-        Pure sphere runs use one fused kernel launch per step (Python launch overhead is about
-        0.1 ms here); with hooks the contact and integration phases are launched separately.
+        One kernel launch per step (Python launch overhead is about 0.1 ms here), clumps and
+        fibres of ``body_steps`` included; with force or integrate hooks, or in timing mode,
+        the phases are launched separately (same operations in the same order: same results).
         """
         n = self.state.n
         t0 = self._tic()
@@ -613,25 +634,34 @@ class Engine:
         self._toc("neighbours", t0)
         # timing mode splits the phases (synchronised timers) at the cost of one more launch
         fused = not (self.force_hooks or self.integrate_hooks or self.timing)
+        bodies = self.body_steps
+        bonds = bodies is not None and bodies.bf is not None
+        clumps = bodies is not None and bodies.cf is not None
         t0 = self._tic()
-        # compile-time switch: runs without a cohesive pair use the Hertz-Mindlin kernel alone
+        # compile-time switches: runs without a cohesive pair use the Hertz-Mindlin kernel alone
         # (unchanged code, compile time and speed); gamma values themselves are runtime data
         d2 = self._step(n, dt, *th, *u, *du, *w, self.nb.nbr, self.nb.hist, fused,
-                        self.cohesion_reach > 0.0)
+                        self.cohesion_reach > 0.0, fused and bonds, fused and clumps)
         self._toc("contacts", t0)
         if not fused:
             t0 = self._tic()
+            if bonds:
+                bodies.fibre_forces(n, dt)
             for hook in self.force_hooks:  # (c) BOND CALL POINT: bond forces add here
                 hook(self, t, dt)
             self._toc("hooks", t0)
             t0 = self._tic()
             d2 = self._integrate(n, dt)
             self._toc("integration", t0)
-            if self.integrate_hooks:
+            if self.integrate_hooks or clumps:
                 t0 = self._tic()
+                if clumps:
+                    bodies.clumps(dt)
                 for hook in self.integrate_hooks:  # CLUMP CALL POINT: gather, integrate, scatter
                     hook(self, t, dt)
                 d2 = self._track_members(n)
                 self._toc("hooks", t0)
+        for hook in self.step_hooks:
+            hook(self, t, dt)
         self._disp2 = d2
         self.steps += 1

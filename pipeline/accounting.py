@@ -145,16 +145,17 @@ class Detector:
             for j in np.flatnonzero(sel)[below]:
                 self._event(ids[j], "passed_deck", k, t, pos_lab[j])
                 self.level[ids[j]] = k + 1
-        for j in np.flatnonzero(live):
+        level = self.level[ids]
+        left = live & ((np.asarray(alive) == 0) | np.any(p_d < self.geom.lo, axis=1)
+                       | np.any(p_d > self.geom.hi, axis=1))
+        end_y = np.append(np.asarray(self.geom.discharge_y, float), np.inf)   # none below the last deck
+        discharged = live & ~left & (p_d[:, 1] > end_y[level])
+        for j in np.flatnonzero(left | discharged):
             pid = int(ids[j])
-            k = int(self.level[pid])
-            p = p_d[j]
-            if not alive[j] or np.any(p < self.geom.lo) or np.any(p > self.geom.hi):
+            if left[j]:
                 self._event(pid, "left_domain", -1, t, pos_lab[j])
-            elif k < len(self.geom.decks) and p[1] > self.geom.discharge_y[k]:
-                self._event(pid, "discharged", k, t, pos_lab[j])
             else:
-                continue
+                self._event(pid, "discharged", int(level[j]), t, pos_lab[j])
             self.gone[pid] = True
             remove.append(pid)
         return np.array(remove, np.int64)

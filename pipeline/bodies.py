@@ -6,10 +6,10 @@ name, or the material name for plain scenario spheres). A particle is one of
 * a free sphere: one engine row (body = chain = -1);
 * a rigid clump: one row per member (body = a unique label, never reused; inv_mass = 1/M of the
   body, so member contacts use the body's mass) and one entry of `kernels.clump.ClumpFields`,
-  integrated by `kernels.clump.integrate_clumps` (engine ``integrate_hooks``);
+  integrated by `kernels.clump.clump_step` inside the engine's step (``Engine.body_steps``);
 * a fibre: one row per sphere (chain = fibre label, link = index along it; inv_mass = 1/segment
   mass, 0 for clamped links) and one beam bond per consecutive pair in
-  `kernels.bond.BondFields` (engine ``force_hooks``). Fibre spheres are free spheres to the
+  `kernels.bond.BondFields` (bond forces inside the engine's step). Fibre spheres are free spheres to the
   engine's integrator (gravity, semi-implicit Euler, floor freeze).
 
 Storage has fixed capacities (spheres, bodies, bonds) with live counts; insertion appends,
@@ -115,10 +115,10 @@ class Bodies:
 
         self.steps = BodySteps(self.engine.state, self.cf, self.bf)
         self.steps.set_gravity(self.engine.gravity)
+        self.steps.set_local_damping(self.alpha)
+        self.engine.body_steps = self.steps      # run inside the engine's step kernel
         if self.bf is not None:
-            self.engine.force_hooks.append(self._bond_hook)
-        if self.cf is not None:
-            self.engine.integrate_hooks.append(self._clump_hook)
+            self.engine.step_hooks.append(self._split_broken)
         self.engine.permute_hooks.append(self.follow)
         self._hooked = True
 
@@ -140,23 +140,18 @@ class Bodies:
         inv[pid] = np.arange(st.n)
         return inv
 
-    def _bond_hook(self, eng, t, dt):
+    def _split_broken(self, eng, t, dt):
+        """Step hook: give the fibre pieces of bonds broken in this step their own chains."""
         from kernels import bond
 
-        if self.n_bonds == 0:
+        if not self.breakable:
             return
-        st = eng.state
-        self.steps.fibre_forces(st.n, dt, self.alpha)
-        if self.breakable:
-            nb = self.bf.n_broken[None]
-            if nb > self._last_broken:
-                bond.split_broken_chains(self.bf, st.chain, st.link, st.n)
-                self._last_broken = nb
-                eng._need_build = True  # the two ends may now touch
-
-    def _clump_hook(self, eng, t, dt):
-        if self.body_ids:
-            self.steps.clumps(dt)
+        nb = self.bf.n_broken[None]
+        if nb > self._last_broken:
+            st = eng.state
+            bond.split_broken_chains(self.bf, st.chain, st.link, st.n)
+            self._last_broken = nb
+            eng._need_build = True  # the two ends may now touch
 
     # ------------------------------------------------------------- insertion
     def add(self, tpl, X, q_place, V, W, pid, clamped=()):

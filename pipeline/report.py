@@ -236,6 +236,53 @@ def scatter_table(table: pd.DataFrame, columns=None) -> pd.DataFrame:
     return out
 
 
+STILL_DRIVE = "still (stage 1)"
+RESOLVED_T = 4.0   # |Welch t| at which a difference counts as resolved (two-sided p ~ 0.02 at 3 + 3 runs)
+
+
+def difference_table(table: pd.DataFrame, columns=None, threshold: float = RESOLVED_T) -> pd.DataFrame:
+    """Each driven DOF against the still-deck reference where both have repeated seeds.
+
+    The reference is the runs with drive ``still (stage 1)`` (runs that share them are copies,
+    not more samples). Per DOF and measure: the two means, their difference, Welch's
+    t = difference / sqrt(s1^2/n1 + s2^2/n2) (sample standard deviations, ddof = 1) and
+    ``resolved`` = |t| >= ``threshold``. Empty when there is no still run or fewer than two
+    runs on a side.
+    """
+    columns = list(columns or ["ccf_removal [-]", "ccf_rate_constant [1/s]", "ginseng_recovery [-]"]
+                   + [c for c, _ in FINDINGS.values()])
+    if "drive" not in table:
+        return pd.DataFrame()
+    drive = table["drive"].astype(str)
+    ref = table[drive == STILL_DRIVE]
+    rows = []
+    if len(ref) < 2:
+        return pd.DataFrame()
+    driven = table[~drive.str.startswith("still")]
+    for dof, g in driven.groupby("dof", sort=False):
+        if len(g) < 2:
+            continue
+        for col in columns:
+            if col not in g:
+                continue
+            a = g[col].astype(float).to_numpy()
+            b = ref[col].astype(float).to_numpy()
+            a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+            if len(a) < 2 or len(b) < 2:
+                continue
+            diff = a.mean() - b.mean()
+            se = np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+            t = diff / se if se > 0 else (0.0 if diff == 0 else np.sign(diff) * np.inf)
+            rows.append({"dof": dof, "measure": col, "n": len(a), "mean": a.mean(),
+                         "still mean": b.mean(), "difference": diff, "welch t": t,
+                         "resolved": bool(abs(t) >= threshold)})
+    out = pd.DataFrame(rows)
+    if not out.empty:
+        out["order"] = out["dof"].map(lambda d: RUN_ORDER.index(d) if d in RUN_ORDER else len(RUN_ORDER))
+        out = out.sort_values(["order"], kind="stable").drop(columns="order").reset_index(drop=True)
+    return out
+
+
 def paper_comparison(table: pd.DataFrame) -> pd.DataFrame:
     """Seed 000's results beside the model's, with a plain verdict by :data:`FINDING_RULE`.
 
@@ -464,9 +511,11 @@ def stage3(run_folders: dict, out: str | Path, window=None, title: str = "screen
         raise ConfigError("stage3", "no runs to report")
     table = efficiency_table(runs)
     comparison = paper_comparison(table)
+    differences = difference_table(table)
     paths = [output.write_csv(out / "efficiency.csv", table),
              output.write_text(out / "efficiency.md", markdown_table_sig(table)),
              output.write_csv(out / "comparison.csv", comparison),
+             *([output.write_csv(out / "differences.csv", differences)] if not differences.empty else []),
              output.write_csv(out / "accounting.csv", pd.concat(
                  [r.accounting.balance.assign(run=r.name) for r in runs], ignore_index=True))]
     img = (lambda path, make, dpi=100: output.save_figure(path, make(), dpi=dpi)) if figures else (lambda *a, **k: None)
@@ -490,6 +539,10 @@ def stage3(run_folders: dict, out: str | Path, window=None, title: str = "screen
                  Block("p", "Per DOF with several runs: mean and sample standard deviation. A difference "
                             "between DOFs smaller than a few standard deviations is not resolved."),
                  Block("table", scatter_table(table))] if table["dof"].duplicated().any() else []),
+              *([Block("h2", "Differences from the still deck (repeated seeds)"),
+                 Block("p", f"Each driven DOF's mean against the still-deck runs' mean; Welch t = "
+                            f"difference / combined standard error; resolved where |t| >= {RESOLVED_T:g}."),
+                 Block("table", differences)] if not differences.empty else []),
               Block("h2", "Per-DOF distribution measures"),
               Block("table", table[["run", "dof", "drive"] + [c for c, _ in FINDINGS.values()] + ["bed_mass [kg]"]]),
               Block("image", img_measures, "per-DOF measures"),

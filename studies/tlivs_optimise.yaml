@@ -12,15 +12,16 @@
 # transport measure (README, "Design optimisation"), not the separation of real roots.
 #
 # Apart from feed.species, THIS FILE MIRRORS studies/tlivs_quick.yaml: everything between the two
-# "mirror" marks below is a copy of it, with ONE more change -- feed.box_min[2] and box_max[2]
-# raised by 0.02 m
+# "mirror" marks below is a copy of it, with TWO more changes -- dem.duration stays 1.2 s (the
+# quick study's earlier length, at which the L9 results in the README were computed; the quick
+# study now runs 3 s), and feed.box_min[2] and box_max[2] raised by 0.02 m
 # (0.08 -> 0.10, 0.26 -> 0.28): at 20 deg the horizontal feed plate sits 0.25 sin(20 deg) =
 # 0.0855 m above the deck frame's origin, above the quick study's feed-box floor (0.08 m), so the
 # lowest roots would start inside the plate. With +0.02 m the box clears the plate by 1.5 cm at
 # 20 deg, 3.5 cm at 15 deg and 5.7 cm at 10 deg (the drop height changes with the inclination:
 # a confound of the inclination factor of a few tenths of a m/s of landing speed).
 # To re-copy after a change of the quick study: replace the mirrored block by
-# studies/tlivs_quick.yaml, keep the species below and add 0.02 to the two feed-box z values
+# studies/tlivs_quick.yaml, keep the species below, dem.duration 1.2 and add 0.02 to the two feed-box z values
 # (tests/test_optimise.py checks exactly this relation). The `runs:` key stays as in the quick
 # study; optimise.dem below selects the coupled run and the seeds.
 #

@@ -22,16 +22,19 @@
 #    common for agricultural DEM (NOTES.md; Horabik & Molenda 2016, Biosyst. Eng. 147:206):
 #    overlaps stay small and bulk flow changes little, while the Rayleigh step grows ~ G^-1/2.
 #  * an initial charge dropped from a feed box over the feed section (the paper: the mixture falls
-#    by gravity), 1.2 s of simulated time.
+#    by gravity), 3 s of simulated time: the charge lands and settles within ~1 s; the other
+#    2 s are vibratory transport and screening (at 1.2 s, the earlier length, the still deck and
+#    the driven ones differed mostly by how the charge had landed).
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force
 #    passes through the centre of mass), so their three runs share one still-deck run, the
 #    reference. To study what such a motion WOULD do, add an `imposed:` what-if, e.g.
 #      imposed: {x: {amplitude: 2.0e-4}, ry: {amplitude: 1.2e-4}, rz: {amplitude: 1.2e-4}}
 #    (the y translation and the rx rotation stage 1 gives; the report marks such runs imposed).
 # Efficiency (seed 000 Eq. 57) is the share of the fed ginseng discharged over the end of the top
-# deck within 1.2 s: at the 0.2-0.26 mm that 2000 N gives this machine (stage 1), roots travel a
-# few cm/s, so within 1.2 s none reaches the end of even this short deck -- the run measures CCF
-# removal, transport speed and the bed's distribution, not the paper's 7 kg batch.
+# deck within the run: at the 0.2-0.26 mm that 2000 N gives this machine (stage 1), roots travel
+# ~3 cm/s, so they need ~20 s to cross even this short deck (0.7 m) and none is discharged in 3 s
+# -- the run measures CCF removal, transport speed and the bed's distribution, not the paper's
+# 7 kg batch.
 #
 # TLIVS: the two-layer inclined vibrating screen of a ginseng harvester, seed 000
 # (000_a661bc617665fbae). Stage 1 (rigid body on springs). Tables 1-4 of the paper (physical
@@ -165,7 +168,7 @@ spring_design:                        # GB/T 23935-2009 style cylindrical helica
 
 # --- Stage 2 (DEM), scaled as described at the top --------------------------------------------
 dem:
-  duration: 1.2                   # s
+  duration: 3.0                   # s
   time_step: 1.2e-5               # s = 17 % of the CCF Rayleigh step (seed 000: 5 %); the largest
                                   # step with >= 10 steps per Hertz contact at 6 m/s impacts
   output_interval: 0.02           # s, frames for stage 3

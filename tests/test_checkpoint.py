@@ -153,7 +153,7 @@ def test_checkpoint_of_another_scenario_is_refused(taichi, tmp_path):
 
 
 def test_bodies_fed_before_the_checkpoint_are_hooked_after_restore(taichi, tmp_path):
-    """A scenario with no bodies at t = 0 (its new Simulation has no clump or bond hooks): a
+    """A scenario with no bodies at t = 0 (its new Simulation computes no clumps or bonds): a
     clump and a fibre fed before the checkpoint are integrated after the restore exactly as in
     the run that goes on."""
     sc = scenario(n_free=4, kinds=(), templates=("db", "weak"))
@@ -165,10 +165,9 @@ def test_bodies_fed_before_the_checkpoint_are_hooked_after_restore(taichi, tmp_p
     sim_a.advance(100)
     path = CK.save(tmp_path / "ck.npz", CK.engine_state(sim_a))
     sim_b = Simulation(sc, **caps)
-    hooks = lambda s: (len(s.engine.force_hooks), len(s.engine.integrate_hooks))  # noqa: E731
-    assert hooks(sim_b) == (0, 0) and hooks(sim_a) == (1, 1)
+    assert sim_b.engine.body_steps is None and sim_a.engine.body_steps is not None
     CK.restore_engine(sim_b, CK.load(path))
-    assert hooks(sim_b) == (1, 1) and sim_b.engine.has_bodies and sim_b.engine.has_chains
+    assert sim_b.engine.body_steps is not None and sim_b.engine.has_bodies and sim_b.engine.has_chains
     for s in (sim_a, sim_b):
         s.advance(150)
     ra, rb = sim_a.snapshot(), sim_b.snapshot()

@@ -341,3 +341,36 @@ def test_fibre_leaving_the_domain_is_frozen_whole(taichi):
     assert list(snap["id"]) == [0, 1] and snap["z"][1] < -0.01
     assert x[:, 2].min() < -0.01 < x[:, 2].max()  # frozen as it crossed, where it was
     assert list(sim.particle_table()["active"]) == [False, False]
+
+
+def test_one_launch_per_step_equals_separate_launches_bitwise(taichi):
+    """Clumps and fibres are computed inside the engine's one step kernel (`Engine.body_steps`).
+    The engine's timing mode launches contacts, bonds, integration, clumps and the member
+    tracking separately, the way the hooks did before: both orders of launches must give the
+    same state bit for bit, with fibres that break (tensile strength low enough that the drop
+    breaks some bonds: the host's chain split runs after the step) and with local damping."""
+    templates = {"db": dumbbell(0.004),
+                 "f": {"kind": "fibre", "material": "bead", "length": 0.012, "diameter": 0.002,
+                       "segments": 6, "bond_damping": 0.3, "strength": 5e3},
+                 "s": {"kind": "sphere", "material": "bead", "radius": 0.002}}
+    box = ([-0.04, -0.04, 0.005], [0.04, 0.04, 0.03])
+
+    def run(separate):
+        sc = scenario([], templates, deck={"side_walls": True, "end_walls": "both"},
+                      duration=0.02, resort_every=1, local_damping=0.2)
+        sim = Simulation(sc, capacity=400, body_capacity=20, bond_capacity=60,
+                         regions=[box[0], box[1]])
+        for k, sp in enumerate(("db", "f", "s")):
+            sim.add_feed([0.0, 0.01], sp, 4, *box, velocity=(0, 0, -0.5), seed=10 * k)
+        sim.engine.timing = separate
+        sim.advance(int(0.02 / sim.dt))
+        return sim, sim.by_id("pos", "vel", "omega")
+
+    fused, a = run(False)
+    apart, b = run(True)
+    broken = int(fused.bodies.bf.n_broken[None])
+    print(f"bonds broken: {broken}; bodies {fused.bodies.cf.count[None]}")
+    assert broken > 0 and broken == int(apart.bodies.bf.n_broken[None])
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    assert np.array_equal(fused.bodies.cf.X.to_numpy(), apart.bodies.cf.X.to_numpy())

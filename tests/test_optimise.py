@@ -467,8 +467,8 @@ def _plate_height(y, length, incl_deg):
 
 
 def test_tlivs_optimise_mirrors_the_quick_study_and_keeps_its_margins():
-    """studies/tlivs_optimise.yaml = studies/tlivs_quick.yaml + optimise, feed box 0.02 m higher
-    and ginseng as equivalent spheres (its header); the feed clears the deck at every inclination
+    """studies/tlivs_optimise.yaml = studies/tlivs_quick.yaml + optimise, feed box 0.02 m higher,
+    1.2 s runs and ginseng as equivalent spheres (its header); the feed clears the deck at every inclination
     level (it would not at 20 deg with the quick study's box); the frequency levels keep > 12 %
     from every mode; the present design is the middle level."""
     from pipeline import study as S
@@ -477,7 +477,9 @@ def test_tlivs_optimise_mirrors_the_quick_study_and_keeps_its_margins():
     s, q = load_study(TLIVS_OPT), load_study(ROOT / "studies" / "tlivs_quick.yaml")
     assert set(s) == set(q) | {"optimise"}
     for k in q:
-        if k != "feed":
+        if k == "dem":   # the one other difference: its L9 was computed at 1.2 s (its header)
+            assert {**s[k], "duration": q[k]["duration"]} == q[k]
+        elif k != "feed":
             assert s[k] == q[k], k
     assert {k: v for k, v in s["feed"].items() if not k.startswith("box") and k != "species"} == \
         {k: v for k, v in q["feed"].items() if not k.startswith("box") and k != "species"}

@@ -150,3 +150,25 @@ def test_repeated_seeds_mean_and_scatter():
     assert sc.loc[("y", "transport_speed [m/s]"), "n"] == 2
     assert sc.loc[("y", "transport_speed [m/s]"), "std"] == pytest.approx(0.03 / 2 ** 0.5, rel=1e-12)
     assert sc.loc[("x", "transport_speed [m/s]"), "std"] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_differences_from_the_still_deck_by_welch_t():
+    """Three seeds each of a still deck (x, shared by ry) and of z: Welch's t by hand for
+    CCF removal; ry's copies of the still run are not counted as more reference samples."""
+    rows = []
+    for seed, (still, z) in enumerate([(0.36, 0.33), (0.37, 0.34), (0.38, 0.36)], start=1):
+        rows += [{"run": f"x_s{seed}", "dof": "x", "drive": "still (stage 1)", "ccf_removal [-]": still},
+                 {"run": f"ry_s{seed}", "dof": "ry", "drive": "still (shared with x)", "ccf_removal [-]": still},
+                 {"run": f"z_s{seed}", "dof": "z", "drive": "stage 1", "ccf_removal [-]": z}]
+    d = report.difference_table(pd.DataFrame(rows)).set_index(["dof", "measure"])
+    assert list(d.index) == [("z", "ccf_removal [-]")]          # ry is a copy of the reference
+    r = d.loc[("z", "ccf_removal [-]")]
+    # means 0.37 and 0.34333; variances 1e-4 and 2.3333e-4 -> se = sqrt((1e-4 + 2.3333e-4) / 3)
+    assert r["difference"] == pytest.approx(0.34333333 - 0.37, rel=1e-6)
+    assert r["welch t"] == pytest.approx(-0.0266667 / math.sqrt(3.3333333e-4 / 3), rel=1e-5)   # -2.53
+    assert not r["resolved"]
+    for r, v in zip([r for r in rows if r["dof"] == "z"], (0.300, 0.301, 0.302)):
+        r["ccf_removal [-]"] = v             # t = -0.069 / sqrt((1e-4 + 1e-6) / 3) = -11.9
+    r = report.difference_table(pd.DataFrame(rows)).iloc[0]
+    assert r["welch t"] == pytest.approx(-0.069 / math.sqrt(1.01e-4 / 3), rel=1e-9) and r["resolved"]
+    assert report.difference_table(pd.DataFrame(rows[:3])).empty    # one still run: no scatter
