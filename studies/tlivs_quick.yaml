@@ -32,9 +32,10 @@
 #    (the y translation and the rx rotation stage 1 gives; the report marks such runs imposed).
 # Efficiency (seed 000 Eq. 57) is the share of the fed ginseng discharged over the end of the top
 # deck within the run: at the 0.2-0.26 mm that 2000 N gives this machine (stage 1), roots travel
-# ~3 cm/s, so they need ~20 s to cross even this short deck (0.7 m) and none is discharged in 3 s
-# -- the run measures CCF removal, transport speed and the bed's distribution, not the paper's
-# 7 kg batch.
+# 1-4 cm/s, so they need ~20 s to cross even this short deck (0.7 m): within 3 s only a root that
+# rolled down the incline is discharged now and then (seeds 1-3: one root in two of the coupled
+# runs, none elsewhere) -- the run measures CCF removal, transport speed and the bed's
+# distribution, not the paper's 7 kg batch (README, "studies/tlivs_quick.yaml").
 #
 # TLIVS: the two-layer inclined vibrating screen of a ginseng harvester, seed 000
 # (000_a661bc617665fbae). Stage 1 (rigid body on springs). Tables 1-4 of the paper (physical

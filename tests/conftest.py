@@ -1,6 +1,15 @@
 """Shared pytest fixtures: a Taichi session per test (init before, ``ti.reset()`` after)."""
 
+import os
+
 import pytest
+
+
+def _threads():
+    """CPU threads per test process: the cores shared among pytest-xdist's workers (all of
+    them without xdist), so that parallel workers do not oversubscribe the machine."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    return max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
 
 
 @pytest.fixture
@@ -9,6 +18,6 @@ def taichi():
     from kernels import init_taichi
     import taichi as ti
 
-    init_taichi(arch="cpu")
+    init_taichi(arch="cpu", threads=_threads())
     yield ti
     ti.reset()

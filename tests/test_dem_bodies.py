@@ -353,17 +353,17 @@ def test_one_launch_per_step_equals_separate_launches_bitwise(taichi):
                  "f": {"kind": "fibre", "material": "bead", "length": 0.012, "diameter": 0.002,
                        "segments": 6, "bond_damping": 0.3, "strength": 5e3},
                  "s": {"kind": "sphere", "material": "bead", "radius": 0.002}}
-    box = ([-0.04, -0.04, 0.005], [0.04, 0.04, 0.03])
+    box = ([-0.04, -0.04, 0.004], [0.04, 0.04, 0.02])   # low: the impacts come early
 
     def run(separate):
         sc = scenario([], templates, deck={"side_walls": True, "end_walls": "both"},
-                      duration=0.02, resort_every=1, local_damping=0.2)
+                      duration=0.008, resort_every=1, local_damping=0.2)
         sim = Simulation(sc, capacity=400, body_capacity=20, bond_capacity=60,
                          regions=[box[0], box[1]])
         for k, sp in enumerate(("db", "f", "s")):
-            sim.add_feed([0.0, 0.01], sp, 4, *box, velocity=(0, 0, -0.5), seed=10 * k)
+            sim.add_feed([0.0, 0.002], sp, 4, *box, velocity=(0, 0, -1.0), seed=10 * k)
         sim.engine.timing = separate
-        sim.advance(int(0.02 / sim.dt))
+        sim.advance(int(0.008 / sim.dt))
         return sim, sim.by_id("pos", "vel", "omega")
 
     fused, a = run(False)
