@@ -215,6 +215,14 @@ def _verdict(dof: str, table: pd.DataFrame) -> tuple[float, float, str]:
                                                                     if "imposed" in drives else "")
 
 
+def _in_run_order(frame: pd.DataFrame) -> pd.DataFrame:
+    """Rows sorted by their ``dof`` in RUN_ORDER (stable: the order within a DOF is kept)."""
+    if frame.empty:
+        return frame
+    order = frame["dof"].map(lambda d: RUN_ORDER.index(d) if d in RUN_ORDER else len(RUN_ORDER))
+    return frame.iloc[np.argsort(order.to_numpy(), kind="stable")].reset_index(drop=True)
+
+
 def scatter_table(table: pd.DataFrame, columns=None) -> pd.DataFrame:
     """Run-to-run scatter where a DOF has several runs (repeated seeds): per DOF and measure
     ``n``, ``mean`` and ``std`` (sample standard deviation, ddof = 1; NaN for one run)."""
@@ -229,11 +237,7 @@ def scatter_table(table: pd.DataFrame, columns=None) -> pd.DataFrame:
                 v = v[np.isfinite(v)]
                 rows.append({"dof": dof, "measure": col, "n": len(v), "mean": v.mean() if len(v) else np.nan,
                              "std": v.std(ddof=1) if len(v) > 1 else np.nan})
-    out = pd.DataFrame(rows)
-    if not out.empty:
-        out["order"] = out["dof"].map(lambda d: RUN_ORDER.index(d) if d in RUN_ORDER else len(RUN_ORDER))
-        out = out.sort_values(["order"], kind="stable").drop(columns="order").reset_index(drop=True)
-    return out
+    return _in_run_order(pd.DataFrame(rows))
 
 
 STILL_DRIVE = "still (stage 1)"
@@ -243,8 +247,8 @@ RESOLVED_T = 4.0   # |Welch t| at which a difference counts as resolved (two-sid
 def difference_table(table: pd.DataFrame, columns=None, threshold: float = RESOLVED_T) -> pd.DataFrame:
     """Each driven DOF against the still-deck reference where both have repeated seeds.
 
-    The reference is the runs with drive ``still (stage 1)`` (runs that share them are copies,
-    not more samples). Per DOF and measure: the two means, their difference, Welch's
+    The reference is the runs with drive ``still (stage 1)`` that are runs of their own (those
+    with a ``shared_with`` are copies of one, not more samples). Per DOF and measure: the two means, their difference, Welch's
     t = difference / sqrt(s1^2/n1 + s2^2/n2) (sample standard deviations, ddof = 1) and
     ``resolved`` = |t| >= ``threshold``. Empty when there is no still run or fewer than two
     runs on a side.
@@ -254,11 +258,12 @@ def difference_table(table: pd.DataFrame, columns=None, threshold: float = RESOL
     if "drive" not in table:
         return pd.DataFrame()
     drive = table["drive"].astype(str)
-    ref = table[drive == STILL_DRIVE]
-    rows = []
+    copy = table["shared_with"].fillna("").astype(str) != "" if "shared_with" in table else False
+    ref = table[(drive == STILL_DRIVE) & ~copy]
     if len(ref) < 2:
         return pd.DataFrame()
     driven = table[~drive.str.startswith("still")]
+    rows = []
     for dof, g in driven.groupby("dof", sort=False):
         if len(g) < 2:
             continue
@@ -276,11 +281,7 @@ def difference_table(table: pd.DataFrame, columns=None, threshold: float = RESOL
             rows.append({"dof": dof, "measure": col, "n": len(a), "mean": a.mean(),
                          "still mean": b.mean(), "difference": diff, "welch t": t,
                          "resolved": bool(abs(t) >= threshold)})
-    out = pd.DataFrame(rows)
-    if not out.empty:
-        out["order"] = out["dof"].map(lambda d: RUN_ORDER.index(d) if d in RUN_ORDER else len(RUN_ORDER))
-        out = out.sort_values(["order"], kind="stable").drop(columns="order").reset_index(drop=True)
-    return out
+    return _in_run_order(pd.DataFrame(rows))
 
 
 def paper_comparison(table: pd.DataFrame) -> pd.DataFrame:

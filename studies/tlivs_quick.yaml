@@ -30,6 +30,9 @@
 #    reference. To study what such a motion WOULD do, add an `imposed:` what-if, e.g.
 #      imposed: {x: {amplitude: 2.0e-4}, ry: {amplitude: 1.2e-4}, rz: {amplitude: 1.2e-4}}
 #    (the y translation and the rx rotation stage 1 gives; the report marks such runs imposed).
+#  * no adhesion by default: `adhesion: true` adds JKR between ginseng and CCF (5 J/m^2, assumed;
+#    materials file). It changes the result more than any DOF does (README: coupled eta 0.023 ->
+#    0.448, CCF removal 0.512 -> 0.238), so its surface energy needs a calibration first.
 # Efficiency (seed 000 Eq. 57) is the share of the fed ginseng discharged over the end of the top
 # deck within the run: at the 0.2-0.26 mm that 2000 N gives this machine (stage 1), roots travel
 # 1-4 cm/s, so they need ~20 s to cross even this short deck (0.7 m): within 3 s only a root that

@@ -157,9 +157,11 @@ def test_differences_from_the_still_deck_by_welch_t():
     CCF removal; ry's copies of the still run are not counted as more reference samples."""
     rows = []
     for seed, (still, z) in enumerate([(0.36, 0.33), (0.37, 0.34), (0.38, 0.36)], start=1):
-        rows += [{"run": f"x_s{seed}", "dof": "x", "drive": "still (stage 1)", "ccf_removal [-]": still},
-                 {"run": f"ry_s{seed}", "dof": "ry", "drive": "still (shared with x)", "ccf_removal [-]": still},
-                 {"run": f"z_s{seed}", "dof": "z", "drive": "stage 1", "ccf_removal [-]": z}]
+        rows += [{"run": f"x_s{seed}", "dof": "x", "drive": "still (stage 1)", "shared_with": "",
+                  "ccf_removal [-]": still},
+                 {"run": f"ry_s{seed}", "dof": "ry", "drive": "still (stage 1)", "shared_with": f"x_s{seed}",
+                  "ccf_removal [-]": still},
+                 {"run": f"z_s{seed}", "dof": "z", "drive": "stage 1", "shared_with": "", "ccf_removal [-]": z}]
     d = report.difference_table(pd.DataFrame(rows)).set_index(["dof", "measure"])
     assert list(d.index) == [("z", "ccf_removal [-]")]          # ry is a copy of the reference
     r = d.loc[("z", "ccf_removal [-]")]

@@ -232,6 +232,7 @@ def test_still_dofs_share_one_still_deck_run(tmp_path):
     assert pd.read_parquet(runs / "x" / "particles.parquet").equals(pd.read_parquet(runs / "ry" / "particles.parquet"))
     t = res["table"].set_index("run")
     assert t.loc["ry", "dof"] == "ry" and t.loc["ry", "ccf_removal [-]"] == t.loc["x", "ccf_removal [-]"]
+    assert t.loc["ry", "shared_with"] == "x" and t.loc["x", "shared_with"] == ""   # a copy, not a sample
 
 
 def test_adhesion_is_an_option():
