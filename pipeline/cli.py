@@ -194,8 +194,8 @@ def cmd_run(args) -> int:
 def cmd_optimise(args) -> int:
     from pipeline import output
     from pipeline.config import load_study
-    from pipeline.optimise import (format_report, get_evaluator, parse_optimise, resolve_study_files,
-                                   run_optimisation, write_outputs)
+    from pipeline.optimise import format_report, get_evaluator, parse_optimise, run_optimisation, write_outputs
+    from pipeline.study import resolve_study_files
 
     study = resolve_study_files(load_study(args.study), Path(args.study).parent)
     spec = parse_optimise(study)

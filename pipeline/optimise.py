@@ -359,18 +359,6 @@ def _file_hashes(study: dict) -> dict:
     return {str(mf): hashlib.sha256(Path(str(mf)).read_bytes()).hexdigest()}
 
 
-def resolve_study_files(study: dict, base: str | Path) -> dict:
-    """A copy of ``study`` with a relative ``materials_file`` made absolute against ``base``
-    (the study file's folder, where :func:`pipeline.study.parse_stage2` looks for it): an
-    evaluation writes its study into its own folder, from where the relative path would not
-    resolve. ``screenlab optimise`` calls this on the study it reads."""
-    out = dict(study)
-    mf = out.get("materials_file")
-    if isinstance(mf, str) and not Path(mf).is_absolute():
-        out["materials_file"] = str((Path(base) / mf).resolve())
-    return out
-
-
 class CachedEvaluator:
     """Runs the real evaluator once per distinct point; results kept as JSON on disk.
 
@@ -1072,7 +1060,7 @@ def dem_evaluator(study: dict, folder: str | Path | None = None) -> dict:
     """DEM outputs of a study: stage 1, its DEM run(s) for every feed seed, stage-3 metrics.
 
     The study is written to ``folder/study.yaml`` (its ``materials_file`` must be absolute:
-    :func:`resolve_study_files`); stage 1 gives the deck motion; every (run, seed) of the
+    :func:`pipeline.study.resolve_study_files`); stage 1 gives the deck motion; every (run, seed) of the
     study's ``runs`` and ``seeds`` (set by ``optimise.dem``) is one :func:`pipeline.study.run_dem`
     executor job in ``folder/runs/<run>_s<seed>`` (run here one after another: the evaluations
     are the parallel unit). A finished run leaves its completion marker and is not rerun; an

@@ -258,8 +258,8 @@ def difference_table(table: pd.DataFrame, columns=None, threshold: float = RESOL
     if "drive" not in table:
         return pd.DataFrame()
     drive = table["drive"].astype(str)
-    copy = table["shared_with"].fillna("").astype(str) != "" if "shared_with" in table else False
-    ref = table[(drive == STILL_DRIVE) & ~copy]
+    shared = table.get("shared_with", pd.Series("", index=table.index)).fillna("").astype(str)
+    ref = table[(drive == STILL_DRIVE) & (shared == "")]
     if len(ref) < 2:
         return pd.DataFrame()
     driven = table[~drive.str.startswith("still")]

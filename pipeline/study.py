@@ -998,6 +998,18 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
             "wall_time_s": wall, "events": {f"{e}[{d}]": int(c) for (e, d), c in counts.items()}}
 
 
+def resolve_study_files(study: dict, base: str | Path) -> dict:
+    """A copy of ``study`` with a relative ``materials_file`` made absolute against ``base``
+    (the study file's folder, where :func:`parse_stage2` looks for it), for a copy of the study
+    written elsewhere (an optimisation's evaluation folder, `with_overrides`), from where the
+    relative path would not resolve."""
+    out = dict(study)
+    mf = out.get("materials_file")
+    if isinstance(mf, str) and not Path(mf).is_absolute():
+        out["materials_file"] = str((Path(base) / mf).resolve())
+    return out
+
+
 def with_overrides(study: Path, overrides: list, out: Path) -> Path:
     """``--set KEY=VALUE``: a copy of the study with existing keys replaced (VALUE read as YAML,
     KEY a key path such as ``dem.duration`` or ``feed.species[1].count``), written to
@@ -1014,8 +1026,7 @@ def with_overrides(study: Path, overrides: list, out: Path) -> Path:
             raise ConfigError("--set", f"must be KEY=VALUE, got {item!r}")
         tokens = parse_key_path(key.strip(), "--set")
         set_key_path(config, tokens, parse_yaml(f"v: {value}", "--set")["v"], f"--set {key.strip()}")
-    if config.get("materials_file") is not None:
-        config["materials_file"] = str((study.parent / str(config["materials_file"])).absolute())
+    config = resolve_study_files(config, study.parent)
     path = out / study.name
     text = f"# {study} with --set {' '.join(map(str, overrides))}\n" + yaml.safe_dump(config, sort_keys=False)
     output.write_text(path, text)

@@ -436,7 +436,8 @@ def test_bad_dem_sections_one_line(tmp_path, capsys, mutate, message):
 
 
 def test_dem_evaluator_refuses_a_relative_materials_file(tmp_path):
-    from pipeline.optimise import dem_evaluator, resolve_study_files
+    from pipeline.optimise import dem_evaluator
+    from pipeline.study import resolve_study_files
 
     s = _tiny_dem_study(tmp_path)
     rel = {k: v for k, v in s.items() if k != "optimise"}
@@ -472,7 +473,7 @@ def test_tlivs_optimise_mirrors_the_quick_study_and_keeps_its_margins():
     level (it would not at 20 deg with the quick study's box); the frequency levels keep > 12 %
     from every mode; the present design is the middle level."""
     from pipeline import study as S
-    from pipeline.optimise import resolve_study_files
+    from pipeline.study import resolve_study_files
 
     s, q = load_study(TLIVS_OPT), load_study(ROOT / "studies" / "tlivs_quick.yaml")
     assert set(s) == set(q) | {"optimise"}

@@ -174,3 +174,5 @@ def test_differences_from_the_still_deck_by_welch_t():
     r = report.difference_table(pd.DataFrame(rows)).iloc[0]
     assert r["welch t"] == pytest.approx(-0.069 / math.sqrt(1.01e-4 / 3), rel=1e-9) and r["resolved"]
     assert report.difference_table(pd.DataFrame(rows[:3])).empty    # one still run: no scatter
+    old = pd.DataFrame([r for r in rows if r["dof"] != "ry"]).drop(columns="shared_with")
+    assert report.difference_table(old).iloc[0]["welch t"] == pytest.approx(r["welch t"], rel=1e-12)  # tables before shared_with
