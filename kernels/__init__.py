@@ -11,7 +11,10 @@ import os
 _ARCHS = ("cpu", "gpu", "cuda", "vulkan", "metal")
 
 
-def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None):
+QUICK_COMPILE_ENV = "SCREENLAB_QUICK_COMPILE"
+
+
+def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None, quick_compile=None):
     """Initialise Taichi once for this process (the only place that calls ``ti.init``).
 
     Parameters
@@ -25,11 +28,22 @@ def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None):
     cache_dir : str or None
         Offline kernel cache folder; None uses Taichi's default (``~/.cache/taichi``).
         A warm cache cuts compilation from ~10 s to ~1 s (docs/benchmarks.md).
+    quick_compile : bool or None
+        Taichi's advanced IR optimisation off: kernels compile about 3x faster and run about
+        1.3x slower, with the same results bit for bit (docs/benchmarks.md). For short runs
+        and the tests. None reads the environment variable ``SCREENLAB_QUICK_COMPILE``
+        (``1`` = on), so that worker processes follow their parent.
 
     Notes
     -----
     Default float is f64: on these CPUs f64 costs about the same as f32, and f32 positions
     lose a 1e-6 m overlap on a 1.5 m deck. Call ``ti.reset()`` before re-initialising.
+
+    Fast math is off: with it, LLVM may reassociate and contract floating-point operations
+    differently in differently shaped loops, so the one-launch and the per-step paths of
+    `kernels.engine.Engine.advance` (and the same code on another CPU) part after a few
+    thousand steps. Without it they agree bit for bit, at no measured cost
+    (docs/benchmarks.md).
     """
     import taichi as ti
 
@@ -41,8 +55,13 @@ def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None):
         default_ip=ti.i32,
         debug=bool(debug),
         offline_cache=True,
+        fast_math=False,
         log_level=ti.WARN,
     )
+    if quick_compile is None:
+        quick_compile = os.environ.get(QUICK_COMPILE_ENV, "") == "1"
+    if quick_compile:
+        kwargs["advanced_optimization"] = False
     if threads is not None and arch == "cpu":
         kwargs["cpu_max_num_threads"] = int(threads)
     if cache_dir is not None:

@@ -44,8 +44,14 @@ half the skin outside, and a clump member up to the clump's size. Velocities are
 Like cohesion it is a compile-time switch: without a period the kernels are compiled exactly
 as before.
 
+Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
+device once per chunk) and works only at list builds. On one CPU thread all steps between two
+builds run in one launch (`_steps`, a serial loop); otherwise each step is one launch of
+parallel loops (`_step`). Both run the same functions in the same order; with Taichi's fast
+math off (`kernels.init_taichi`) they give the same bits.
+
 The deck moves rigidly: the host passes its pose (rotation matrix Rd, translation u about the
-centre c) and rates (u', w) each step; a point fixed to the deck at rest position X is at
+centre c) and rates (u', w) for each step; a point fixed to the deck at rest position X is at
 c + Rd (X - c) + u and moves with u' + w x (x - c - u).
 """
 
@@ -64,6 +70,7 @@ from kernels.neighbour import Neighbours, _pow2, min_image
 from kernels.state import SPHERE_FIELDS, State
 
 ROLLING_MODELS = ("standard", "relative")
+POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -94,10 +101,13 @@ class Engine:
     period_x : float or None
         Periodic width W [m]: x is periodic over [-W/2, W/2) (module docstring); None or 0 =
         not periodic. ValueError when W holds fewer than 3 neighbour cells (2 R_max + skin).
+    batched : bool or None
+        Run the steps between two list builds in one kernel launch on one thread (`advance`);
+        None = when Taichi runs on one CPU thread, where it saves the per-step launch cost.
     """
 
     def __init__(self, capacity, lo, hi, max_radius, skin=None, clamp_normal_force=False,
-                 rolling_model="standard", resort_every=25, pair_capacity=None, period_x=None):
+                 rolling_model="standard", resort_every=25, pair_capacity=None, period_x=None, batched=None):
         if rolling_model not in ROLLING_MODELS:
             raise ValueError(f"rolling_model: {rolling_model!r} not in {ROLLING_MODELS}")
         self.clamp = bool(clamp_normal_force)
@@ -115,7 +125,7 @@ class Engine:
         self.wall_touch = ti.field(ti.i32, shape=capacity)
         self.deck_cand = ti.field(ti.i32, shape=capacity)
         self.deck_lever = 0.0   # [m] largest distance from the motion centre to a deck point
-        self._deck_ref = None   # deck pose (theta, u) at the last candidate update
+        self._deck_ref = None   # deck pose (6,) (theta, u) at the last candidate update
         self.tmp_wall_touch = ti.field(ti.i32, shape=capacity)
         self.kill_z = float(lo[2])
         cell = 2.0 * max_radius + self.skin
@@ -127,7 +137,8 @@ class Engine:
         self.force_hooks = []
         self.integrate_hooks = []
         # clump and fibre work inside the step kernel (kernels.bodies.BodySteps, or None), and
-        # host callbacks hook(engine, t, dt) after each step (e.g. splitting broken fibres)
+        # host callbacks hook(engine, t, dt) after each launch (e.g. splitting broken fibres:
+        # a one-launch batch of steps ends after the step that broke a bond)
         self.body_steps = None
         self.step_hooks = []
         # hook(engine, new_index) after a spatial re-sort: new_index[old] = new sphere index
@@ -140,6 +151,11 @@ class Engine:
         self.pose_c = ti.Vector.field(3, ti.f64, shape=())
         self.pose_du = ti.Vector.field(3, ti.f64, shape=())
         self.pose_w = ti.Vector.field(3, ti.f64, shape=())
+        # deck poses of up to POSE_ROWS steps (theta, u, du, w per row), loaded once per chunk
+        self.pose_table = ti.field(ti.f64, shape=(POSE_ROWS, 12))
+        cfg = ti.lang.impl.current_cfg()
+        self.batched = (cfg.arch == ti.cpu and cfg.cpu_max_num_threads == 1
+                        if batched is None else bool(batched))
         self.grav = ti.Vector.field(3, ti.f64, shape=())
         self.kill_z_f = ti.field(ti.f64, shape=())
         self.kill_z_f[None] = self.kill_z
@@ -157,6 +173,7 @@ class Engine:
         self.timing = False
         self._need_build = True
         self.steps = 0
+        self.launches = 0   # step-kernel launches (steps / launches: the batching achieved)
         self.set_deck_pose()
 
     # --------------------------------------------------------------- set-up
@@ -547,14 +564,10 @@ class Engine:
                 if x.z < kill_z:
                     s.alive[i] = 0
 
-    @ti.kernel
-    def _step(self, n: ti.i32, dt: ti.f64, th0: ti.f64, th1: ti.f64, th2: ti.f64, u0: ti.f64,
-              u1: ti.f64, u2: ti.f64, du0: ti.f64, du1: ti.f64, du2: ti.f64, w0: ti.f64,
-              w1: ti.f64, w2: ti.f64, nbr: ti.template(), hist: ti.template(),
-              integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
-              clumps: ti.template(), periodic: ti.template()) -> ti.f64:
-        # serial part: the deck pose, once per step
-        self._set_pose(th0, th1, th2, u0, u1, u2, du0, du1, du2, w0, w1, w2)
+    @ti.func
+    def _one_step(self, n, dt, nbr: ti.template(), hist: ti.template(),
+                  integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
+                  clumps: ti.template(), periodic: ti.template()):
         self._contact_loop(n, dt, nbr, hist, cohesion, periodic)
         if ti.static(integrate):
             # the order of the integration contract: (c) bonds, (d)+(e) spheres, then clumps
@@ -566,7 +579,49 @@ class Engine:
             if ti.static(clumps):
                 self.body_steps.integrate_func(dt)
                 self._track_loop(n)
+
+    @ti.kernel
+    def _step(self, n: ti.i32, dt: ti.f64, row: ti.i32, nbr: ti.template(),
+              hist: ti.template(), integrate: ti.template(), cohesion: ti.template(),
+              bonds: ti.template(), clumps: ti.template(), periodic: ti.template()) -> ti.f64:
+        """One step with the deck pose of row ``row`` of the pose table (parallel loops)."""
+        self._pose_row(row)  # serial part, once per step
+        self._one_step(n, dt, nbr, hist, integrate, cohesion, bonds, clumps, periodic)
         return self.nb.max_disp2[None]
+
+    @ti.kernel
+    def _steps(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32, disp_limit: ti.f64,
+               nbr: ti.template(), hist: ti.template(), cohesion: ti.template(),
+               bonds: ti.template(), clumps: ti.template(), periodic: ti.template()) -> ti.i32:
+        """Up to ``count`` steps in one launch, on one thread, poses from rows row0, row0 + 1, ...
+        Stops after the step whose largest displacement since the list build reaches the Verlet
+        limit (2 |d|max >= disp_limit, the host's test in `advance`) or that broke a bond.
+        Returns the steps done."""
+        done = 0
+        broken = 0
+        if ti.static(bonds):
+            broken = self.body_steps.bf.n_broken[None]
+        ti.loop_config(serialize=True)
+        for k in range(count):
+            self._pose_row(row0 + k)
+            self._one_step(n, dt, nbr, hist, True, cohesion, bonds, clumps, periodic)
+            done = k + 1
+            if 2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit:
+                break
+            if ti.static(bonds):
+                if self.body_steps.bf.n_broken[None] != broken:
+                    break   # the host splits the fibre (a step hook) before the next step
+        return done
+
+    @ti.kernel
+    def _load_poses(self, poses: ti.types.ndarray(dtype=ti.f64, ndim=2), rows: ti.i32):
+        for k, q in ti.ndrange(rows, 12):
+            self.pose_table[k, q] = poses[k, q]
+
+    @ti.func
+    def _pose_row(self, row):
+        q = ti.Vector([self.pose_table[row, c] for c in ti.static(range(12))])
+        self._set_pose(q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7], q[8], q[9], q[10], q[11])
 
     @ti.func
     def _set_pose(self, th0, th1, th2, u0, u1, u2, du0, du1, du2, w0, w1, w2):
@@ -695,13 +750,13 @@ class Engine:
             ok, total = nb.build_lists(resorted=resort)
         self._need_build = False
 
-    def _deck_travel(self, th, u):
-        """Upper bound of how far any deck point moved since the last candidate update [m]."""
+    def _deck_travel(self, poses):
+        """Upper bound of how far any deck point moved since the last candidate update [m], for
+        each pose row (k, 12) (theta, u, ...): |u - u_ref| + |theta - theta_ref| x lever."""
         if self._deck_ref is None:
-            return math.inf
-        th0, u0 = self._deck_ref
-        dth = math.sqrt(sum((a - b) ** 2 for a, b in zip(th, th0)))
-        du = math.sqrt(sum((a - b) ** 2 for a, b in zip(u, u0)))
+            return np.full(len(poses), math.inf)
+        dth = np.sqrt(np.sum((poses[:, 0:3] - self._deck_ref[0:3]) ** 2, axis=1))
+        du = np.sqrt(np.sum((poses[:, 3:6] - self._deck_ref[3:6]) ** 2, axis=1))
         return du + dth * self.deck_lever
 
     def _tic(self):
@@ -715,36 +770,76 @@ class Engine:
             self.timers[key] += time.perf_counter() - t0
 
     def step(self, t, dt, pose=None):
-        """Advance the state by one step dt [s] from time t [s] with the current deck pose, or
-        with ``pose`` = 12 floats (theta, u, du, w) for this step.
+        """Advance the state by one step dt [s] from time t [s] with the current deck pose
+        (`set_deck_pose`), or with ``pose`` = 12 floats (theta, u, du, w) for this step."""
+        if pose is None:
+            pose = [v for a in self._pose_args for v in a]
+        self.advance(t, dt, np.asarray(pose, float).reshape(1, 12))
 
-        One kernel launch per step (Python launch overhead is about 0.1 ms here), clumps and
-        fibres of ``body_steps`` included; with force or integrate hooks, or in timing mode,
-        the phases are launched separately (same operations in the same order: same results).
+    def advance(self, t, dt, poses):
+        """Advance len(poses) steps of dt [s] from time t [s]; row k of ``poses`` (k, 12) is the
+        deck pose (theta, u, du, w) of step k.
+
+        The rows go to the device once (the pose table); the host works only at list builds.
+        On one CPU thread (``batched``) the steps between two list builds run in one kernel
+        launch, which ends early after a step that broke a bond; otherwise one launch per step
+        (Python launch overhead is ~0.1-0.3 ms). Step hooks run after each launch. Force or
+        integrate hooks and timing mode launch the phases of each step separately. All paths
+        do the same operations in the same order: the same results, bit for bit.
         """
-        n = self.state.n
-        t0 = self._tic()
-        th, u, du, w = self._pose_args if pose is None else (pose[0:3], pose[3:6], pose[6:9],
-                                                             pose[9:12])
+        poses = np.ascontiguousarray(poses, dtype=np.float64).reshape(-1, 12)
+        for first in range(0, len(poses), POSE_ROWS):
+            block = poses[first:first + POSE_ROWS]
+            self._load_poses(block, len(block))
+            self._advance_block(t + first * dt, dt, block)
+
+    def _advance_block(self, t, dt, block):
+        half_skin = 0.5 * self.skin
         # the JKR reach eats into the skin (0 without cohesion): see set_pair_table
-        if (self._need_build or 2.0 * math.sqrt(self._disp2) >= self.skin - self.cohesion_reach
-                or self._deck_travel(th, u) >= 0.5 * self.skin):
-            self.rebuild()
-            self._disp2 = 0.0
-            self._deck_ref = (tuple(th), tuple(u))
-            self._deck_candidates(n, self.skin, *th, *u)
-        self._toc("neighbours", t0)
-        # timing mode splits the phases (synchronised timers) at the cost of one more launch
+        disp_limit = self.skin - self.cohesion_reach
         fused = not (self.force_hooks or self.integrate_hooks or self.timing)
+        batched = self.batched and fused
         bodies = self.body_steps
         bonds = bodies is not None and bodies.bf is not None
         clumps = bodies is not None and bodies.cf is not None
-        t0 = self._tic()
         # compile-time switches: runs without a cohesive pair use the Hertz-Mindlin kernel alone
         # (unchanged code, compile time and speed); gamma values themselves are runtime data
-        d2 = self._step(n, dt, *th, *u, *du, *w, self.nb.nbr, self.nb.hist, fused,
-                        self.cohesion_reach > 0.0, fused and bonds, fused and clumps,
-                        self.periodic)
+        flags = (self.cohesion_reach > 0.0, fused and bonds, fused and clumps, self.periodic)
+        travel = self._deck_travel(block)
+        row = 0
+        while row < len(block):
+            t0 = self._tic()
+            n = self.state.n
+            if (self._need_build or 2.0 * math.sqrt(self._disp2) >= disp_limit
+                    or travel[row] >= half_skin):
+                self.rebuild()
+                self._disp2 = 0.0
+                self._deck_ref = block[row, 0:6].copy()
+                self._deck_candidates(n, self.skin, *block[row, 0:6].tolist())
+                travel = self._deck_travel(block)
+            self._toc("neighbours", t0)
+            if batched:   # up to the first pose that moved the deck half a skin
+                ahead = np.flatnonzero(travel[row:] >= half_skin)
+                count = int(ahead[0]) if len(ahead) else len(block) - row
+                done = self._steps(n, dt, row, count, disp_limit, self.nb.nbr, self.nb.hist,
+                                   *flags)
+                self._disp2 = self.nb.max_disp2[None]
+                for hook in self.step_hooks:
+                    hook(self, t + (row + done - 1) * dt, dt)
+            else:
+                self._disp2 = self._step_phases(t + row * dt, dt, row, fused, bonds, clumps, flags)
+                done = 1
+            self.steps += done
+            self.launches += 1
+            row += done
+
+    def _step_phases(self, t, dt, row, fused, bonds, clumps, flags):
+        """One step of pose-table row ``row``: one launch, or the phases apart (hooks, timing
+        mode: synchronised timers at the cost of more launches). Returns max |d|^2 [m^2]."""
+        n = self.state.n
+        bodies = self.body_steps
+        t0 = self._tic()
+        d2 = self._step(n, dt, row, self.nb.nbr, self.nb.hist, fused, *flags)
         self._toc("contacts", t0)
         if not fused:
             t0 = self._tic()
@@ -766,5 +861,4 @@ class Engine:
                 self._toc("hooks", t0)
         for hook in self.step_hooks:
             hook(self, t, dt)
-        self._disp2 = d2
-        self.steps += 1
+        return d2

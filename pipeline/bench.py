@@ -1,5 +1,6 @@
 """`screenlab bench dem`: particle-steps per second of the standard bed (docs/benchmarks.md), 1 and 2 threads,
-compile time apart, per-phase split, and the same bed in LIGGGHTS when it is installed.
+compile time apart, per-phase split, and the same bed in LIGGGHTS when it is installed;
+``--bed quick``: the default study's own bed (root clumps and CCF on the periodic strip).
 
 Standard bed: spheres of 4 mm (E = 5 MPa, nu = 0.3, rho = 1100, e = 0.5, mu = 0.5, mu_r = 0.01)
 in a walled box on a deck inclined 15 deg that vibrates vertically 0.5 mm at 46.6 Hz,
@@ -152,6 +153,83 @@ def time_taichi(sc, state, t0, threads, steps, phase_steps=50):
         ti.reset()
 
 
+# --------------------------------------------------------------------------- quick bed
+QUICK_STUDY = "studies/tlivs_quick.yaml"
+
+
+def quick_bed(study, run="coupled", seed=1):
+    """The Simulation of one run of a study at t = 0, as `pipeline.study.run_dem` builds it."""
+    from pipeline.config import load_yaml
+    from pipeline.dem import Simulation
+    from pipeline.study import build_scenario, parse_stage2, plan_feed, run_motion, run_stage1
+
+    config = load_yaml(study)
+    spec = parse_stage2(config, os.path.dirname(os.path.abspath(study)))
+    motion = run_motion(run_stage1(config).motion, run, spec.centre_of_mass)
+    plan = plan_feed(spec.feed, spec.materials, seed)
+    sc, _ = build_scenario(spec, motion, seed, plan)
+    members = [1 if t == "" else len(plan.templates[t].local_spheres()[1]) for t in plan.template]
+    bodies = sum(1 for t in plan.template if t != "")
+    return Simulation(sc, capacity=int(sum(members)), body_capacity=bodies, bond_capacity=0,
+                      regions=[spec.feed.box_min, spec.feed.box_max])
+
+
+def time_quick_bed(study, threads, settle_s, steps):
+    """Settle the bed of the study's coupled run for ``settle_s`` [s], then time ``steps`` steps
+    from the same state with one launch per list build (batched) and one launch per step.
+    Returns one dict per launch path: spheres, rate [sphere-steps/s], ms/step, list builds."""
+    import taichi as ti
+
+    from kernels import init_taichi
+    from pipeline import checkpoint as CK
+
+    init_taichi(threads=threads)
+    try:
+        sim = quick_bed(study)
+        sim.advance(int(round(settle_s / sim.dt)))
+        state = CK.engine_state(sim)
+        rows = []
+        for batched in (True, False):
+            CK.restore_engine(sim, state)
+            sim.engine.batched = batched
+            sim.advance(10)   # compiles this path's kernel
+            ti.sync()
+            b0, l0 = sim.engine.nb.builds, sim.engine.launches
+            w0 = time.perf_counter()
+            sim.advance(steps)
+            ti.sync()
+            wall = time.perf_counter() - w0
+            n = sim.engine.state.n
+            rows.append({"bed": "quick", "threads": threads, "batched": batched, "n": n,
+                         "t_s": sim.time, "rate": n * steps / wall, "step_ms": 1e3 * wall / steps,
+                         "list_builds": sim.engine.nb.builds - b0,
+                         "launches": sim.engine.launches - l0})
+        return rows
+    finally:
+        ti.reset()
+
+
+def run_quick_bench(args):
+    """``screenlab bench dem --bed quick``: the default study's bed, both launch paths."""
+    study = args.study or QUICK_STUDY
+    steps = args.steps or 5000
+    settle = args.settle if args.settle is not None else 1.5
+    print(f"quick bed: the coupled run of {study}, seed 1, settled {settle:g} s, then {steps} steps "
+          f"timed from the same state with each launch path")
+    rows = []
+    for th in args.threads:
+        for r in time_quick_bed(study, th, settle, steps):
+            rows.append(r)
+            print(f"threads={th} {'one launch per list build' if r['batched'] else 'one launch per step':26s}: "
+                  f"{r['n']} spheres, {r['rate'] / 1e6:.2f} M sphere-steps/s ({r['step_ms']:.3f} ms/step), "
+                  f"{r['list_builds']} list builds, {r['launches']} launches", flush=True)
+    if args.json:
+        from pipeline.output import write_json
+
+        write_json(args.json, {"taichi": rows})
+    return 0
+
+
 # ------------------------------------------------------------------------------ LIGGGHTS
 def liggghts_command():
     """The LIGGGHTS executable, or None."""
@@ -264,11 +342,14 @@ def time_liggghts(state, W, L, threads, steps, dt):
 # ------------------------------------------------------------------------------ command
 def run_bench(args):
     """Entry point of ``screenlab bench dem``; prints the table, returns the exit code."""
+    if args.bed == "quick":
+        return run_quick_bench(args)
+    settle = args.settle if args.settle is not None else 0.05
     rows = []
     lig_rows = []
     use_lig = not args.no_liggghts and liggghts_command() is not None
     print(f"standard bed: 4 mm spheres, 15 deg deck, z 0.5 mm at 46.6 Hz, dt = 5 % Rayleigh; "
-          f"settle >= {args.settle} s (whole periods), then both codes time the same state "
+          f"settle >= {settle} s (whole periods), then both codes time the same state "
           f"over {'one period' if not args.steps else f'{args.steps} steps'}")
     if not use_lig:
         print("LIGGGHTS: not run (" + ("--no-liggghts" if args.no_liggghts else "not installed")
@@ -276,7 +357,7 @@ def run_bench(args):
     from pipeline.dem import choose_time_step
 
     for n in args.sizes:
-        sc, state, t0 = _settled_state(n, args.settle)
+        sc, state, t0 = _settled_state(n, settle)
         dt = choose_time_step(sc, []).dt
         steps = args.steps or period_steps(dt)
         W, L = sc.deck.width, sc.deck.length

@@ -53,7 +53,7 @@ def engine_state(sim) -> dict:
     out.update({f"nb.{k}": getattr(eng.nb, k).to_numpy() for k in _NB})
     out.update({f"engine.{k}": getattr(eng, k).to_numpy() for k in _ENGINE if hasattr(eng, k)})
     ref = getattr(eng, "_deck_ref", None)   # deck pose at the last candidate update
-    out["deck_ref"] = np.array([np.nan] * 6 if ref is None else [*ref[0], *ref[1]], float)
+    out["deck_ref"] = np.full(6, np.nan) if ref is None else np.asarray(ref, float)
     out["host"] = np.array([eng.state.n, eng.nb.n_pairs, eng.nb.builds, eng.nb.grows, eng.nb.pair_capacity,
                             int(eng._need_build), eng.steps, sim.step_count], np.int64)
     out["host_f"] = np.array([eng._disp2, sim.time], float)
@@ -156,7 +156,7 @@ def restore_engine(sim, data) -> None:
             getattr(eng, k).from_numpy(data[f"engine.{k}"])
     if hasattr(eng, "_deck_ref"):
         ref = data["deck_ref"]
-        eng._deck_ref = None if np.isnan(ref).any() else (tuple(map(float, ref[:3])), tuple(map(float, ref[3:])))
+        eng._deck_ref = None if np.isnan(ref).any() else np.asarray(ref, float).copy()
     eng.state.n = n
     eng.nb.n_pairs, eng.nb.builds, eng.nb.grows = n_pairs, builds, grows
     eng._need_build = bool(need)

@@ -401,7 +401,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--steps", type=int, default=0, help="timed steps per case (default: one "
                    "vibration period, 2641 steps)")
-    p.add_argument("--settle", type=float, default=0.05, help="settling time before timing [s]")
+    p.add_argument("--settle", type=float, default=None, help="settling time before timing [s] "
+                   "(default 0.05 s; 1.5 s for --bed quick)")
+    p.add_argument("--bed", choices=["standard", "quick"], default="standard",
+                   help="standard: the sphere bed of docs/benchmarks.md; quick: the default "
+                   "study's root clumps and CCF, timed with both launch paths")
+    p.add_argument("--study", help="--bed quick: the study whose coupled run gives the bed "
+                   "(default studies/tlivs_quick.yaml)")
     p.add_argument("--no-liggghts", action="store_true", help="skip LIGGGHTS even if installed")
     p.add_argument("--repeat", type=int, default=1, help="best of N alternating runs per case")
     p.add_argument("--json", help="also write the table as JSON to this file")

@@ -717,26 +717,28 @@ class Simulation:
 
     def advance(self, n_steps):
         """Advance n_steps steps of dt (feeds insert at their steps)."""
+        from kernels.engine import POSE_ROWS
+
         eng = self.engine
         dt = self.dt
         left = int(n_steps)
         while left > 0:
             self._run_feeds()
-            chunk = min(left, 4096)
+            chunk = min(left, POSE_ROWS)
             if self._feeds:
                 chunk = max(1, min(chunk, self._feeds[0][0] - self.step_count))
             left -= chunk
-            poses = [None] * chunk
+            t = (self.step_count + np.arange(chunk)) * dt
             if self.motion is not None:
-                # deck poses of a chunk of steps at once (numpy), then plain floats per step
-                t = (self.step_count + np.arange(chunk)) * dt
+                # deck poses of a chunk of steps at once: rows (theta, u, du, w)
                 q = self.motion.displacement(t)
                 qd = self.motion.velocity(t)
-                poses = np.hstack([q[:, 3:], q[:, :3], qd[:, :3], qd[:, 3:]]).tolist()
-            for k in range(chunk):
-                eng.step(self.time, dt, poses[k])
-                self.step_count += 1
-                self.time = self.step_count * dt
+                poses = np.hstack([q[:, 3:], q[:, :3], qd[:, :3], qd[:, 3:]])
+            else:
+                poses = np.tile(np.concatenate(eng._pose_args), (chunk, 1))
+            eng.advance(self.time, dt, poses)
+            self.step_count += chunk
+            self.time = self.step_count * dt
         self._run_feeds()
         below = self.bodies.clumps_below(eng.kill_z)
         if below:  # clumps that fell out of the domain: frozen like free spheres are

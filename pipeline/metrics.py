@@ -76,6 +76,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import DOF_NAMES
+from pipeline.stop_rule import EMPTY
 from pipeline.config import ConfigError
 
 PRODUCT = "ginseng"   # default product: the species that should report to the overflow ([TLIVS])
@@ -1120,8 +1121,8 @@ class RunMetrics:
                "T50 [s]": time_to_fraction(acc, product, "discharged", 0.5),
                "T90 [s]": time_to_fraction(acc, product, "discharged", 0.9),
                "fines_passage_rate [1/s]": passage_hazard(acc, fines, self.window)}
-        if self.eta_at is not None:
-            ok = self.eta_at <= acc.t_end + 1e-12
+        if self.eta_at is not None:   # known after the end only where nothing was left to move
+            ok = self.eta_at <= acc.t_end + 1e-12 or self.stop == EMPTY
             row["product_recovery_at [-]"] = (float(outcome_curve(acc, product, "discharged", [self.eta_at])[0])
                                               if ok else float("nan"))
         row.update(self.measures)
@@ -1134,7 +1135,7 @@ def analyse_run(folder: str | Path, name: str | None = None, window=None, bin_s:
     """Validate a run folder and compute its accounting, separation, measures and fields.
 
     ``eta_at`` [s]: also report eta at this time (``product_recovery_at [-]``; NaN for a run
-    that ended before it). ``window`` (t1, t2) [s] of the bed measures: by default the
+    that ended before it, except one that stopped with its top deck empty: its final eta). ``window`` (t1, t2) [s] of the bed measures: by default the
     measuring window after a steady state (run.json ``measure_from_s``), else the second half.
     """
     run = load_run(folder)

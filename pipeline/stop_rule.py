@@ -97,6 +97,9 @@ def _steady(t: float, rule: StopRule, species, mass, feed_time, left_at) -> bool
     return True
 
 
+EMPTY = "the top deck is empty"   # stop reason after which no measure can change
+
+
 @dataclass(frozen=True)
 class Stop:
     """Why a run stopped; ``measure_from`` [s]: start of the measuring window after a steady
@@ -123,7 +126,7 @@ def stop_reason(t: float, rule: StopRule, product: str, species, mass, feed_time
     fed = feed_time <= t + 1e-12
     left = left_at <= t + 1e-12
     if fed.all() and left.all():
-        return Stop("the top deck is empty")
+        return Stop(EMPTY)
     if rule.product_fraction is not None:
         is_p = species == product
         total = float(mass[is_p].sum())

@@ -11,28 +11,24 @@
 # it: what this study optimises is how fast rolling ginseng is carried off a short deck, a
 # transport measure (docs/optimise.md), not the separation of real roots.
 #
-# Apart from feed.species, THIS FILE MIRRORS studies/tlivs_quick.yaml: everything between the two
-# "mirror" marks below is a copy of it, with TWO more changes -- dem.duration stays 1.2 s (the
-# quick study's earlier length, at which the L9 results in docs/optimise.md were computed; the quick
-# study now runs 3 s), and feed.box_min[2] and box_max[2] raised by 0.02 m
-# (0.08 -> 0.10, 0.26 -> 0.28): at 20 deg the horizontal feed plate sits 0.25 sin(20 deg) =
-# 0.0855 m above the deck frame's origin, above the quick study's feed-box floor (0.08 m), so the
-# lowest roots would start inside the plate. With +0.02 m the box clears the plate by 1.5 cm at
-# 20 deg, 3.5 cm at 15 deg and 5.7 cm at 10 deg (the drop height changes with the inclination:
-# a confound of the inclination factor of a few tenths of a m/s of landing speed).
-# To re-copy after a change of the quick study: replace the mirrored block by
-# studies/tlivs_quick.yaml, keep the species below, dem.duration 1.2 and add 0.02 to the two feed-box z values
-# (tests/test_optimise.py checks exactly this relation). The `runs:` key stays as in the quick
-# study; optimise.dem below selects the coupled run and the seeds.
+# Its DEM section is the walled 0.5 m x 0.3 m deck section that studies/tlivs_quick.yaml used
+# before that study became a periodic strip (docs/studies/tlivs.md), kept so that the L9 results
+# in docs/optimise.md stay reproducible, with two changes: dem.duration 1.2 s, and the feed
+# box's z raised by 0.02 m (0.08 -> 0.10, 0.26 -> 0.28): at 20 deg the horizontal feed plate
+# sits 0.25 sin(20 deg) = 0.0855 m above the deck frame's origin, above a feed-box floor of
+# 0.08 m, so the lowest spheres would start inside the plate. With +0.02 m the box clears the
+# plate by 1.5 cm at 20 deg, 3.5 cm at 15 deg and 5.7 cm at 10 deg (the drop height changes
+# with the inclination: a confound of the inclination factor of a few tenths of a m/s of
+# landing speed; tests/test_optimise.py checks the clearance). optimise.dem below selects the
+# coupled run and the seeds.
 #
 # Regenerate the results (docs/optimise.md; ~15 min on 2 free cores):
 #   rm -rf /tmp/tlivs_opt && python -m pipeline optimise studies/tlivs_optimise.yaml --out /tmp/tlivs_opt --workers 2
 # (without the rm, finished evaluations are read from /tmp/tlivs_opt/optimise/cache).
 #
-# ============================== mirror of studies/tlivs_quick.yaml: begin ==============================
-# TLIVS quick study: the default study (README, command 1). Stage 1 = studies/tlivs.yaml exactly (copied
-# below, unchanged); stage 2 is a SCALED-DOWN DEM of [TLIVS]'s screen, built to run all seven
-# runs (x, y, z, rx, ry, rz, coupled) in well under 15 minutes on 2 cores. What is scaled and why:
+# ====================== the earlier walled quick study (stage 1 and the DEM section) ======================
+# Stage 1 = studies/tlivs.yaml exactly (copied below, unchanged); stage 2 is a SCALED-DOWN DEM of
+# [TLIVS]'s screen. What is scaled and why (the earlier quick study's own notes):
 #
 #  * deck: a 0.5 m long inclined section (the paper's is 1.5 m) of 0.3 m width (paper 0.8 m) with
 #    0.1 m horizontal feed and discharge sections, the paper's 15 deg and 5 mm square apertures
@@ -216,7 +212,7 @@ feed:
     - {name: ccf, material: ccf, count: 700,
        diameter: {mean: 0.003, std: 0.0002, min: 0.0026, max: 0.0034}}
 runs: [x, y, z, rx, ry, rz, coupled]
-# ============================== mirror of studies/tlivs_quick.yaml: end ================================
+# ====================== end of the earlier walled quick study ======================
 
 # --- Optimisation ---------------------------------------------------------------------------------
 # Variables (3 factors at 3 levels; the middle level of each is the present design):

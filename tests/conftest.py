@@ -4,6 +4,10 @@ import os
 
 import pytest
 
+# Tests run short: kernels compiled without Taichi's advanced optimisation compile ~3x faster
+# and give the same bits (kernels.init_taichi). Set here so spawned run processes follow.
+os.environ.setdefault("SCREENLAB_QUICK_COMPILE", "1")
+
 
 def _threads():
     """CPU threads per test process: the cores shared among pytest-xdist's workers (all of

@@ -179,3 +179,24 @@ def test_resort_with_clumps_calls_permute_hooks(taichi):
     assert len(got) == 1 and not np.array_equal(pid, np.arange(n))
     assert np.array_equal(pid[got[0]], np.arange(n))
     assert np.allclose(eng.state.pos.to_numpy()[:n][got[0]], pos)
+
+
+def test_one_launch_batches_equal_one_launch_per_step(taichi):
+    """The steps between two list builds in one serial launch (``batched``) and one launch per
+    step give the same bits: clumps, a fibre whose bond breaks (the batch ends after that step
+    for the host's split), feeds, removals and a vibrating deck (tests/test_checkpoint.py)."""
+    import test_checkpoint as TC
+    from pipeline import checkpoint as CK
+
+    runs = {}
+    for batched in (True, False):
+        sim = Simulation(TC.scenario(), **TC.CAPS)
+        sim.engine.batched = batched
+        TC._script(sim, lambda s: s)
+        runs[batched] = (CK.engine_state(sim), sim.engine.steps, sim.engine.launches,
+                         int(sim.bodies.bf.n_broken[None]))
+    (a, steps_a, launches_a, broken_a), (b, steps_b, launches_b, broken_b) = runs[True], runs[False]
+    assert broken_a == broken_b > 0 and steps_a == steps_b == 550
+    assert launches_b == steps_b and launches_a < steps_a / 5   # batches of several steps
+    differ = [k for k in a if not np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")]
+    assert not differ, differ

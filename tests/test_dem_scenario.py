@@ -80,7 +80,7 @@ def test_unstable_time_step_message_names_the_limit():
 
 
 def test_time_step_estimate_and_rayleigh():
-    """Rayleigh step of the bench bead (NOTES.md: 5 % = 8.12 us) and the impact-speed estimate."""
+    """Rayleigh step of the bench bead (docs/benchmarks.md: 5 % = 8.12 us) and the impact-speed estimate."""
     G = 5e6 / (2 * 1.3)
     assert 0.05 * rayleigh_step(0.002, 1100, G, 0.3) == pytest.approx(8.12e-6, rel=2e-3)
     sc = scenario_from_text(BINDING.replace("gravity: [0, 0, 0]", "gravity: [0, 0, -9.81]")

@@ -52,6 +52,18 @@ def test_separation_measures_by_hand(tmp_path):
     assert s.newton - s.hancock == pytest.approx(-0.1, rel=1e-12)
 
 
+def test_eta_at_after_the_end_only_for_an_empty_deck(tmp_path):
+    """eta at a time after the run's end is unknown (NaN), unless the run stopped with its top
+    deck empty: then nothing could move any more and it is the final eta (0.8 here)."""
+    folder = accounting_case(tmp_path / "r")
+    t_end = M.analyse_run(folder).row()["t_end [s]"]
+    assert np.isnan(M.analyse_run(folder, eta_at=t_end + 1.0).row()["product_recovery_at [-]"])
+    meta = json.loads((folder / "run.json").read_text())
+    (folder / "run.json").write_text(json.dumps(dict(meta, stop_reason="the top deck is empty")))
+    row = M.analyse_run(folder, eta_at=t_end + 1.0).row()
+    assert row["product_recovery_at [-]"] == pytest.approx(0.8, rel=1e-12) == row["product_recovery [-]"]
+
+
 def test_species_roles_from_run_json(tmp_path):
     """The same run with its species called potato and soil, the roles in run.json: the same
     eta, removal and T50 as under the default names; without roles the default names find nothing."""

@@ -462,41 +462,31 @@ def test_cache_key_follows_the_materials_file_contents(tmp_path):
 
 
 def _plate_height(y, length, incl_deg):
-    """Upper surface of the quick study's bent top deck at rest (deck frame) [m]: horizontal
+    """Upper surface of studies/tlivs_optimise.yaml's bent top deck at rest (deck frame) [m]: horizontal
     feed section at the top of the incline, inclined section through the origin."""
     a = np.radians(incl_deg)
     return np.where(y < -0.5 * length * np.cos(a), 0.5 * length * np.sin(a), -y * np.tan(a))
 
 
-def test_tlivs_optimise_mirrors_the_quick_study_and_keeps_its_margins():
-    """studies/tlivs_optimise.yaml = studies/tlivs_quick.yaml + optimise, feed box 0.02 m higher,
-    1.2 s runs and ginseng as equivalent spheres (its header); the feed clears the deck at every inclination
-    level (it would not at 20 deg with the quick study's box); the frequency levels keep > 12 %
-    from every mode; the present design is the middle level."""
+def test_tlivs_optimise_keeps_its_feed_clearance_and_margins():
+    """studies/tlivs_optimise.yaml (the earlier walled quick-study deck, its header): ginseng as
+    equivalent spheres, the feed clears the deck at every inclination level (a box 0.02 m lower
+    would not at 20 deg); the frequency levels keep > 12 % from every mode; the present design
+    is the middle level."""
     from pipeline import study as S
     from pipeline.study import resolve_study_files
 
-    s, q = load_study(TLIVS_OPT), load_study(ROOT / "studies" / "tlivs_quick.yaml")
-    assert set(s) == set(q) | {"optimise"}
-    for k in q:
-        if k == "dem":   # the one other difference: its L9 was computed at 1.2 s (its header)
-            assert {**s[k], "duration": q[k]["duration"]} == q[k]
-        elif k != "feed":
-            assert s[k] == q[k], k
-    assert {k: v for k, v in s["feed"].items() if not k.startswith("box") and k != "species"} == \
-        {k: v for k, v in q["feed"].items() if not k.startswith("box") and k != "species"}
+    s = load_study(TLIVS_OPT)
     assert [sp["name"] for sp in s["feed"]["species"]] == ["ginseng", "ccf"]
     assert all("shape" not in sp for sp in s["feed"]["species"])     # the sphere variant
-    for b in ("box_min", "box_max"):
-        np.testing.assert_allclose(s["feed"][b], np.add(q["feed"][b], [0, 0, 0.02]), atol=1e-12)
     spec = parse_optimise(resolve_study_files(s, TLIVS_OPT.parent))
     assert spec.evaluator == "dem" and spec.dem["runs"] == ("coupled",) and len(spec.dem["seeds"]) >= 2
     assert spec.names == ["f_hz", "m_unb_kg", "incl_deg"] and spec.design["array"] == "L9"
     for v in spec.variables:
         assert v.levels[1] == pytest.approx(v.baseline, rel=1e-12), v.name
     # feed: lowest particle bottom above the deck surface below it, at 10, 15, 20 deg
-    quick_box = {**s["feed"], "box_min": q["feed"]["box_min"], "box_max": q["feed"]["box_max"]}
-    for box, ok in ((s["feed"], True), (quick_box, False)):
+    lower = {**s["feed"], **{b: np.subtract(s["feed"][b], [0, 0, 0.02]).tolist() for b in ("box_min", "box_max")}}
+    for box, ok in ((s["feed"], True), (lower, False)):
         cfg = {**s, "feed": box, "materials_file": str(ROOT / "studies" / "materials" / "ginseng_ccf.yaml")}
         gaps = []
         for incl in (10.0, 15.0, 20.0):

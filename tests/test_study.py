@@ -91,6 +91,15 @@ def test_bad_runs_option(tmp_path, capsys):
     assert code == 2 and out.err.strip().count("\n") == 0 and "--arch: unknown Taichi backend 'tpu'" in out.err
 
 
+def walled_quick():
+    """studies/tlivs_quick.yaml with side walls instead of the periodic width (every DOF allowed)."""
+    from pipeline.config import load_yaml
+
+    cfg = load_yaml(ROOT / "studies" / "tlivs_quick.yaml")
+    cfg["deck"].update(periodic_width=False, side_walls=True)
+    return cfg
+
+
 def test_run_motion_is_stage1_dof_alone():
     from pipeline import study as S
     from pipeline.config import load_yaml
@@ -123,7 +132,7 @@ def test_imposed_what_if_motion():
     from pipeline import study as S
     from pipeline.config import load_yaml
 
-    cfg = load_yaml(ROOT / "studies" / "tlivs_quick.yaml")
+    cfg = walled_quick()   # rz: not on a periodic strip
     cfg["imposed"] = {"x": {"amplitude": 1.0e-3, "phase_rad": 0.5}, "rz": {"amplitude": 2e-3, "frequency_hz": 20}}
     s1 = S.run_stage1(cfg)
     spec = S.parse_stage2(cfg, ROOT / "studies")
@@ -146,7 +155,7 @@ def test_matched_what_ifs_beside_the_stage1_runs():
     from pipeline import study as S
     from pipeline.config import load_yaml
 
-    cfg = load_yaml(ROOT / "studies" / "tlivs_quick.yaml")
+    cfg = walled_quick()   # rotations: not on a periodic strip
     cfg["imposed"] = "matched"
     s1 = S.run_stage1(cfg)
     spec = S.parse_stage2(cfg, ROOT / "studies")
@@ -154,9 +163,9 @@ def test_matched_what_ifs_beside_the_stage1_runs():
     imposed = S.matched_what_ifs(spec, s1.motion)
     coupled = S.run_motion(s1.motion, "coupled", spec.centre_of_mass)
     centre = np.zeros((1, 3))
-    a = np.radians(15)                 # the quick deck: 0.5 m at 15 deg, 0.1 m flat ends, 0.3 m wide
-    ends = [(-(0.25 * np.cos(a) + 0.1), 0.25 * np.sin(a)), (0.25 * np.cos(a) + 0.1, -0.25 * np.sin(a))]
-    corners = np.array([[sx * 0.15, y, z] for sx in (-1, 1) for y, z in ends])
+    a = np.radians(15)                 # the quick deck: 0.3 m at 15 deg, flat ends 0.06 and 0.04 m, 0.08 m wide
+    ends = [(-(0.15 * np.cos(a) + 0.06), 0.15 * np.sin(a)), (0.15 * np.cos(a) + 0.04, -0.15 * np.sin(a))]
+    corners = np.array([[sx * 0.04, y, z] for sx in (-1, 1) for y, z in ends])
     for run in ("x_matched", "z_matched", "rx_matched", "rz_matched"):
         m = S.run_motion(s1.motion, run, spec.centre_of_mass, imposed)
         assert S.drive_label(s1.motion, run, imposed) == "imposed (matched)"
@@ -193,6 +202,7 @@ def test_other_species_names_with_their_roles():
     from pipeline.config import ConfigError, load_yaml
 
     cfg = load_yaml(ROOT / "studies" / "tlivs_quick.yaml")
+    cfg.pop("report")
     for sp, name in zip(cfg["feed"]["species"], ("potato", "soil")):
         sp["name"] = name
     with pytest.raises(ConfigError, match="report.product: missing"):

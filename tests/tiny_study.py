@@ -1,5 +1,5 @@
 """A tiny TLIVS study for the mission tests: studies/tlivs_quick.yaml's stage 1 and materials,
-a 0.2 m x 0.1 m deck section and a few dozen spheres dropped over its inclined part, so that
+a walled 0.2 m x 0.1 m deck section and a few dozen spheres dropped over its inclined part, so that
 within 0.1 s some CCF pass the apertures and some particles roll over the discharge end."""
 
 from pathlib import Path
@@ -14,7 +14,10 @@ def tiny_config(**dem):
     cfg["materials_file"] = str(ROOT / "studies" / "materials" / "ginseng_ccf.yaml")
     cfg["dem"].update({"duration": 0.15, "output_interval": 0.01, "check_interval": 0.001,
                        "checkpoint_interval": 0.05, "threads": 1, **dem})
+    cfg["dem"].pop("until", None)
+    cfg.pop("report", None)
     cfg["deck"].update({"length": 0.2, "width": 0.1, "bent": {"feed_length": 0.0, "discharge_length": 0.02},
+                        "periodic_width": False, "side_walls": True,
                         "end_walls": "none", "stack": [{"offset": [0, 0, -0.05], "apertures": None}]})
     cfg["feed"] = {"box_min": [-0.045, -0.07, 0.02], "box_max": [0.045, 0.085, 0.06], "seed": 3,
                    "velocity": [0.0, 0.3, 0.0],
