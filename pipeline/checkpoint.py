@@ -1,6 +1,6 @@
 """Checkpoints of a running DEM: every Taichi field of the engine, contact history included.
 
-A checkpoint is one ``.npz`` file written atomically (temporary file, flushed to disk, then
+A checkpoint is one compressed ``.npz`` file written atomically (temporary file, flushed to disk, then
 ``os.replace``); the checkpoint it replaces is kept as ``<name>.prev.npz`` (`previous`). On
 resuming, `load_latest` takes the newest readable one: a damaged newest file (a truncated
 write, a full disk) is named, removed and passed over for the previous one; when neither can
@@ -189,7 +189,7 @@ def save(path: str | Path, arrays: dict) -> Path:
 
     def write(tmp):
         with open(tmp, "wb") as fh:   # a file object: np.savez would append .npz to a name
-            np.savez(fh, **arrays)
+            np.savez_compressed(fh, **arrays)   # fields are sized for the capacity: mostly zeros
             fh.flush()
             os.fsync(fh.fileno())
         if path.exists():

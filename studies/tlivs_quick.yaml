@@ -1,44 +1,43 @@
 # TLIVS quick study: the default study (README, command 1). Stage 1 = studies/tlivs.yaml exactly (copied
-# below, unchanged); stage 2 is a SCALED-DOWN DEM of [TLIVS]'s screen, built to run all seven
-# runs (x, y, z, rx, ry, rz, coupled) in well under 15 minutes on 2 cores. What is scaled and why:
+# below, unchanged); stage 2 is a SCALED-DOWN DEM of [TLIVS]'s screen, sized so that eta -- the ginseng
+# screened out over the discharge end over the ginseng fed ([TLIVS] Eq. 57) -- is measured over the
+# material's stay on the deck, and so that the five distinct runs of one seed finish within 15 minutes
+# on 2 cores (docs/studies/tlivs.md). What is scaled and why:
 #
-#  * deck: a 0.5 m long inclined section (the paper's is 1.5 m) of 0.3 m width (paper 0.8 m) with
-#    0.1 m horizontal feed and discharge sections, the paper's 15 deg and 5 mm square apertures
-#    (8 mm pitch, 31 % open area), side plates, a solid second deck 0.1 m below. It is the middle
-#    of the real deck: the body's centre of mass stays 0.069 m below the inclined section's centre
-#    (studies/tlivs.yaml), so rotations act with their real lever arms near the centre only.
-#  * ginseng: multi-sphere tapered roots ([TLIVS]'s multi-ball model; its Table 7 is missing):
-#    a straight tap root, head radius 9 mm and tip radius 3 mm at the mean length of 50 mm
-#    ([TLIVS]: "the average length of ginseng is 50 mm"), 10 overlapping spheres
-#    (pipeline/templates.py tapered_root), 6.4 g at 1050 kg/m^3, the volume of a 22.7 mm sphere.
-#    Lengths normal 50 +- 7 mm truncated to 36-64 mm ([TLIVS]: normal size distribution), in 5
-#    size classes, each root scaled geometrically with its length. 40 roots (0.26 kg).
-#  * CCF: coarse-grained, 3 mm spheres ([TLIVS] used 1 mm) -- still below the 5 mm aperture so
-#    they can pass; 1 mm spheres would need ~30x more particles and a 3x smaller step. 3000 of
-#    them (10.6 g): a CCF layer of a few millimetres under the feed. The mass ratio ginseng : CCF
-#    is 25 : 1 here against 7 : 1 assumed for the paper's batch (studies/tlivs.yaml): the CCF that
-#    would match it (37 g = 10 600 spheres) is beyond this study's time budget.
-#  * shear moduli reduced (studies/materials/ginseng_ccf.yaml: 5 MPa ginseng, 1 MPa CCF), as is
-#    common for agricultural DEM (Horabik & Molenda 2016, Biosyst. Eng. 147:206):
-#    overlaps stay small and bulk flow changes little, while the Rayleigh step grows ~ G^-1/2.
-#  * an initial charge dropped from a feed box over the feed section (the paper: the mixture falls
-#    by gravity), 3 s of simulated time: the charge lands and settles within ~1 s; the other
-#    2 s are vibratory transport and screening (at 1.2 s, the earlier length, the still deck and
-#    the driven ones differed mostly by how the charge had landed).
-#  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force
-#    passes through the centre of mass), so their three runs share one still-deck run, the
-#    reference. To study what such a motion WOULD do, add an `imposed:` what-if, e.g.
-#      imposed: {x: {amplitude: 2.0e-4}, ry: {amplitude: 1.2e-4}, rz: {amplitude: 1.2e-4}}
-#    (the y translation and the rx rotation stage 1 gives; the report marks such runs imposed).
+#  * deck: a 0.3 m inclined section (the paper's is 1.5 m) with horizontal feed and discharge sections
+#    of 0.06 and 0.04 m ([TLIVS] Fig. 2: a bent plate with horizontal ends), 15 deg, the paper's 5 mm
+#    square apertures (8 mm pitch), a solid second deck 0.06 m below. PERIODIC ACROSS ITS WIDTH: an
+#    80 mm strip (10 pitches) standing for the middle of a wide deck, no side plates. 80 mm is more
+#    than the longest root (64 mm) and three neighbour cells (3 x 20 mm). At the ~0.04 m/s that
+#    stage 1's coupled motion gives the bed, a root needs ~7 s to cross: the length is what a 7 s
+#    run can clear. The body's centre of mass stays 0.069 m below the inclined section's centre
+#    (studies/tlivs.yaml).
+#  * ginseng: 24 multi-sphere tapered roots ([TLIVS]'s multi-ball model; its Table 7 is missing): a
+#    straight tap root, head radius 9 mm and tip radius 3 mm at the mean length of 50 mm ([TLIVS]:
+#    "the average length of ginseng is 50 mm"), 10 overlapping spheres (pipeline/templates.py
+#    tapered_root), 6.4 g at 1050 kg/m^3. Lengths normal 50 +- 7 mm truncated to 36-64 mm ([TLIVS]:
+#    normal size distribution), in 5 size classes, each root scaled geometrically with its length.
+#    0.16 kg; eta moves in steps of ~1/24, and its seed-to-seed scatter (+-0.13) is about the
+#    binomial scatter of 24 roots.
+#  * CCF: coarse-grained, 3 mm spheres ([TLIVS] used 1 mm) -- still below the 5 mm aperture so they
+#    can pass; 800 of them (2.8 g), a thin layer among the roots. 1 mm spheres would need ~30x more
+#    particles and a 3x smaller step.
+#  * shear moduli reduced (studies/materials/ginseng_ccf.yaml: 5 MPa ginseng, 1 MPa CCF), as is common
+#    for agricultural DEM (Horabik & Molenda 2016, Biosyst. Eng. 147:206): overlaps stay small and
+#    bulk flow changes little, while the Rayleigh step grows ~ G^-1/2.
+#  * an initial charge dropped from a feed box over the feed section and the crest (the paper: the
+#    mixture falls by gravity); each run until 90 % of the ginseng has left the top deck, at most
+#    7 s; report.eta_at gives every run's eta at 6 s.
+#  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
+#    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
+#    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
+#    what an x motion WOULD do, add an `imposed:` what-if, e.g. imposed: {x: {amplitude: 2.0e-4}}.
 #  * no adhesion by default: `adhesion: true` adds JKR between ginseng and CCF (5 J/m^2, assumed;
-#    materials file). It changes the result more than any DOF does (docs/studies/tlivs.md: coupled eta 0.023 ->
-#    0.448, CCF removal 0.512 -> 0.238), so its surface energy needs a calibration first.
-# Efficiency ([TLIVS] Eq. 57) is the share of the fed ginseng discharged over the end of the top
-# deck within the run: at the 0.2-0.26 mm that 2000 N gives this machine (stage 1), roots travel
-# 1-4 cm/s, so they need ~20 s to cross even this short deck (0.7 m): within 3 s only a root that
-# rolled down the incline is discharged now and then (seeds 1-3: one root in two of the coupled
-# runs, none elsewhere) -- the run measures CCF removal, transport speed and the bed's
-# distribution, not the paper's 7 kg batch (docs/studies/tlivs.md).
+#    materials file). On the earlier walled design it changed the result more than any DOF did
+#    (docs/studies/tlivs.md), so its surface energy needs a calibration first.
+#  * seeds: `--seeds 1,2,3` repeats every run with other charges; the differences from the still deck
+#    are then tested pair by pair (paired t, Holm). Three seeds do not resolve eta's differences
+#    (docs/studies/tlivs.md); six do for y and the coupled motion.
 #
 # TLIVS: the two-layer inclined vibrating screen of a ginseng harvester
 # ([TLIVS], docs/references.md). Stage 1 (rigid body on springs). Tables 1-4 of the paper (physical
