@@ -33,8 +33,9 @@
 #    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
 #    what an x motion WOULD do, add an `imposed:` what-if, e.g. imposed: {x: {amplitude: 2.0e-4}}.
 #  * no adhesion by default: `adhesion: true` adds JKR between ginseng and CCF (5 J/m^2, assumed;
-#    materials file). On the earlier walled design it changed the result more than any DOF did
-#    (docs/studies/tlivs.md), so its surface energy needs a calibration first.
+#    materials file). It changes the CCF's screening more than any DOF does (coupled CCF removal
+#    0.92 -> 0.13, eta at 6 s 0.44 -> 0.79: docs/studies/tlivs.md), so its surface energy needs a
+#    calibration first.
 #  * seeds: `--seeds 1,2,3` repeats every run with other charges; the differences from the still deck
 #    are then tested pair by pair (paired t, Holm). Three seeds do not resolve eta's differences
 #    (docs/studies/tlivs.md); six do for y and the coupled motion.
