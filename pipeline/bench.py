@@ -160,18 +160,14 @@ QUICK_STUDY = "studies/tlivs_quick.yaml"
 def quick_bed(study, run="coupled", seed=1):
     """The Simulation of one run of a study at t = 0, as `pipeline.study.run_dem` builds it."""
     from pipeline.config import load_yaml
-    from pipeline.dem import Simulation
-    from pipeline.study import build_scenario, parse_stage2, plan_feed, run_motion, run_stage1
+    from pipeline.study import (build_scenario, feed_simulation, parse_stage2, plan_feed,
+                                run_motion, run_stage1)
 
     config = load_yaml(study)
     spec = parse_stage2(config, os.path.dirname(os.path.abspath(study)))
     motion = run_motion(run_stage1(config).motion, run, spec.centre_of_mass)
     plan = plan_feed(spec.feed, spec.materials, seed)
-    sc, _ = build_scenario(spec, motion, seed, plan)
-    members = [1 if t == "" else len(plan.templates[t].local_spheres()[1]) for t in plan.template]
-    bodies = sum(1 for t in plan.template if t != "")
-    return Simulation(sc, capacity=int(sum(members)), body_capacity=bodies, bond_capacity=0,
-                      regions=[spec.feed.box_min, spec.feed.box_max])
+    return feed_simulation(build_scenario(spec, motion, seed, plan)[0], plan, spec.feed)
 
 
 def time_quick_bed(study, threads, settle_s, steps):

@@ -910,6 +910,23 @@ def build_scenario(spec: Stage2Spec, motion: DeckMotion | None, seed: int, plan:
     return sc, feed_info(plan)
 
 
+def feed_simulation(sc, plan: FeedPlan, feed: Feed):
+    """The `pipeline.dem.Simulation` of a run's scenario, with room for the whole feed plan:
+    its spheres, clumps and fibre bonds, and the feed box as a region of the domain."""
+    from pipeline.dem import Simulation
+
+    members = plan_members(plan)
+    kinds = np.array(["sphere" if t == "" else plan.templates[t].kind for t in plan.template])
+    return Simulation(sc, capacity=int(members.sum()), body_capacity=int(np.sum(kinds != "sphere")),
+                      bond_capacity=int(np.sum((members - 1)[kinds == "fibre"])),
+                      regions=[feed.box_min, feed.box_max])
+
+
+def plan_members(plan: FeedPlan) -> np.ndarray:
+    """(n,) spheres of each particle of the feed plan (1 for a sphere, a body's member count)."""
+    return np.array([1 if t == "" else len(plan.templates[t].local_spheres()[1]) for t in plan.template])
+
+
 def feed_batch(sim, plan: FeedPlan, k: int, feed: Feed, seed: int) -> list:
     """Insert batch k (> 0) of ``plan`` into ``sim`` now: random sequential addition in the feed
     box around the spheres already there, random orientations (numpy default_rng([seed, k]):
@@ -1006,7 +1023,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     from pipeline import checkpoint as CK
     from pipeline import output
     from pipeline.accounting import Detector, deck_pose, geometry_from_plates
-    from pipeline.dem import PARQUET_COLUMNS, Simulation, check_scenario, write_vtk
+    from pipeline.dem import PARQUET_COLUMNS, check_scenario, write_vtk
     from pipeline.metrics import write_run_tables
     from pipeline.stop_rule import left_times, stop_reason
 
@@ -1026,11 +1043,8 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     key = hashlib.sha256(json.dumps({"study": text, "run": run, "seed": seed, "motion": motion},
                                     sort_keys=True).encode()).hexdigest()
     init_taichi(arch=arch, threads=threads or spec.threads)
-    members = np.array([1 if t == "" else len(plan.templates[t].local_spheres()[1]) for t in plan.template])
-    kinds = np.array(["sphere" if t == "" else plan.templates[t].kind for t in plan.template])
-    sim = Simulation(sc, capacity=int(members.sum()), body_capacity=int(np.sum(kinds != "sphere")),
-                     bond_capacity=int(np.sum((members - 1)[kinds == "fibre"])),
-                     regions=[spec.feed.box_min, spec.feed.box_max])
+    sim = feed_simulation(sc, plan, spec.feed)
+    n_spheres = int(plan_members(plan).sum())
     lo, hi = (np.array(v, float) for v in sim.domain)
     hi = hi + np.array([0.0, 0.0, 1.0])   # nothing is "thrown out" upwards
     det = Detector(geometry_from_plates(sim.plates, sc.deck, lo, hi), len(info))
@@ -1183,7 +1197,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
             "time_step_s": dt, "rayleigh_step_s": sim.step_info.rayleigh,
             "steps_per_contact": sim.step_info.steps_per_contact, "check_interval_s": check_every * dt,
             "output_interval_s": out_every * dt, "steps": sim.step_count, "particles": len(info),
-            "spheres": int(members.sum()), "wall_time_s": wall, "resumed_from_s": resumed_from, "motion": motion,
+            "spheres": n_spheres, "wall_time_s": wall, "resumed_from_s": resumed_from, "motion": motion,
             "model": species_models(spec.feed), "feed_batches": plan.batches, "drive": drive}
     write_run_tables(folder, info, events, meta)
     output.write_text(folder / "config.yaml", text)
@@ -1195,7 +1209,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     seg_dir.rmdir()
     CK.discard(ck_path)
     counts = events.groupby(["event", "deck"]).size()
-    return {"run": run, "seed": seed, "particles": len(info), "spheres": int(members.sum()),
+    return {"run": run, "seed": seed, "particles": len(info), "spheres": n_spheres,
             "steps": sim.step_count, "time_step_s": dt,
             "wall_time_s": wall, "events": {f"{e}[{d}]": int(c) for (e, d), c in counts.items()}}
 
