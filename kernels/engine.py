@@ -246,9 +246,10 @@ class Engine:
         translation u [m], translation rate du [m/s] and angular velocity w [rad/s].
 
         A deck point at rest position X is at c + R(theta)(X - c) + u, R by Rodrigues' formula
-        (exact rotation, so the small-rotation pose never distorts the deck).
+        (exact rotation, so the small-rotation pose never distorts the deck). Kept as ``pose``
+        (12 floats), the pose of every step until the next call.
         """
-        self._pose_args = tuple(tuple(float(v) for v in a) for a in (theta, u, du, w))
+        self.pose = np.concatenate([np.asarray(a, float).reshape(3) for a in (theta, u, du, w)])
 
     # -------------------------------------------------------------- kernels
     @ti.func
@@ -772,9 +773,7 @@ class Engine:
     def step(self, t, dt, pose=None):
         """Advance the state by one step dt [s] from time t [s] with the current deck pose
         (`set_deck_pose`), or with ``pose`` = 12 floats (theta, u, du, w) for this step."""
-        if pose is None:
-            pose = [v for a in self._pose_args for v in a]
-        self.advance(t, dt, np.asarray(pose, float).reshape(1, 12))
+        self.advance(t, dt, np.asarray(self.pose if pose is None else pose, float).reshape(1, 12))
 
     def advance(self, t, dt, poses):
         """Advance len(poses) steps of dt [s] from time t [s]; row k of ``poses`` (k, 12) is the

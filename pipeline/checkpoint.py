@@ -1,7 +1,7 @@
 """Checkpoints of a running DEM: every Taichi field of the engine, contact history included.
 
-A checkpoint is one compressed ``.npz`` file written atomically (temporary file, flushed to disk, then
-``os.replace``); the checkpoint it replaces is kept as ``<name>.prev.npz`` (`previous`). On
+A checkpoint is one compressed ``.npz`` file written atomically (temporary file, flushed to
+disk, then ``os.replace``); the checkpoint it replaces is kept as ``<name>.prev.npz`` (`previous`). On
 resuming, `load_latest` takes the newest readable one: a damaged newest file (a truncated
 write, a full disk) is named, removed and passed over for the previous one; when neither can
 be read, the run starts afresh (there is nothing to resume) and says so. Temporary files left by a

@@ -735,7 +735,7 @@ class Simulation:
                 qd = self.motion.velocity(t)
                 poses = np.hstack([q[:, 3:], q[:, :3], qd[:, :3], qd[:, 3:]])
             else:
-                poses = np.tile(np.concatenate(eng._pose_args), (chunk, 1))
+                poses = np.tile(eng.pose, (chunk, 1))
             eng.advance(self.time, dt, poses)
             self.step_count += chunk
             self.time = self.step_count * dt

@@ -1135,8 +1135,9 @@ def analyse_run(folder: str | Path, name: str | None = None, window=None, bin_s:
     """Validate a run folder and compute its accounting, separation, measures and fields.
 
     ``eta_at`` [s]: also report eta at this time (``product_recovery_at [-]``; NaN for a run
-    that ended before it, except one that stopped with its top deck empty: its final eta). ``window`` (t1, t2) [s] of the bed measures: by default the
-    measuring window after a steady state (run.json ``measure_from_s``), else the second half.
+    that ended before it, except one that stopped with its top deck empty: its final eta).
+    ``window`` (t1, t2) [s] of the bed measures: by default the measuring window after a
+    steady state (run.json ``measure_from_s``), else the second half.
     """
     run = load_run(folder)
     acc = account(run)
