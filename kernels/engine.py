@@ -104,10 +104,14 @@ class Engine:
     batched : bool or None
         Run the steps between two list builds in one kernel launch on one thread (`advance`);
         None = when Taichi runs on one CPU thread, where it saves the per-step launch cost.
+    small_radius : float
+        Spheres up to this radius [m] also get a fine neighbour grid (`kernels.neighbour`,
+        `kernels.neighbour.two_level_split`); 0 = one grid.
     """
 
     def __init__(self, capacity, lo, hi, max_radius, skin=None, clamp_normal_force=False,
-                 rolling_model="standard", resort_every=25, pair_capacity=None, period_x=None, batched=None):
+                 rolling_model="standard", resort_every=25, pair_capacity=None, period_x=None, batched=None,
+                 small_radius=0.0):
         if rolling_model not in ROLLING_MODELS:
             raise ValueError(f"rolling_model: {rolling_model!r} not in {ROLLING_MODELS}")
         self.clamp = bool(clamp_normal_force)
@@ -132,7 +136,8 @@ class Engine:
         self.period_x = float(period_x or 0.0)
         self.periodic = self.period_x > 0.0
         self.nb = Neighbours(self.state, lo, hi, cell, self.skin,
-                             pair_capacity or 16 * capacity, period=self.period_x)
+                             pair_capacity or 16 * capacity, period=self.period_x,
+                             small_radius=small_radius)
         self.resort_every = int(resort_every)
         self.force_hooks = []
         self.integrate_hooks = []

@@ -1,4 +1,4 @@
-"""Neighbour search: counting-sort cell grid and a Verlet list in CSR form holding the history.
+"""Neighbour search: counting-sort cell grids and a Verlet list in CSR form holding the history.
 
 Built every few steps (when some sphere has moved more than half the skin since the last build):
 
@@ -12,14 +12,22 @@ Built every few steps (when some sphere has moved more than half the skin since 
    grows the storage and rebuilds (never a silent truncation);
 4. fill the list, carrying the tangential history of pairs that were already listed.
 
+Two levels for polydisperse beds (``small_radius > 0``, chosen by `two_level_split`): each
+coarse cell lists its large spheres, then its small ones, and the small spheres are binned once
+more in a fine grid of cells 2 r_s + skin. A large sphere scans the 27 coarse cells around it
+(all spheres); a small one scans the large spheres of those cells and the 27 fine cells around
+it. Every pair is still found from both sides, so the list is the same set of pairs as with one
+grid, in another order; a 3 mm sphere among 20 mm roots then scans a few dozen candidates
+instead of thousands.
+
 Pairs that must not touch are left out here: members of one clump (body_i == body_j >= 0) and
 bonded neighbours of one fibre (chain_i == chain_j >= 0, |link_i - link_j| <= 1).
 
 Periodic width (``period > 0``): the box is periodic in x over [-W/2, W/2), W = ``period``.
-The grid has nx = floor(W / cell_size) >= 3 columns of width W / nx (>= cell_size), cell
+Each grid has nx = floor(W / cell_size) >= 3 columns of width W / nx (>= cell_size), cell
 columns wrap (x index modulo nx, any x is binned) and pair distances use the minimum image
-(`min_image`). It is a compile-time switch of the kernels: without a period they are compiled
-exactly as before (same code, same results).
+(`min_image`). It is a compile-time switch of the kernels, as the two levels are: without
+them the kernels are compiled exactly as before.
 """
 
 
@@ -49,9 +57,164 @@ def excluded(bi, bj, ci, cj, li, lj):
     return (bi >= 0 and bi == bj) or (ci >= 0 and ci == cj and ti.abs(li - lj) <= 1)
 
 
+# bucket layouts of a CellGrid (compile-time switch of its binning kernel)
+ALL_SPHERES = 0    # one bucket per cell: every live sphere
+LARGE_SMALL = 1    # two buckets per cell: the large spheres of the cell, then the small ones
+SMALL_ONLY = 2     # one bucket per cell: the small spheres only
+
+
+@ti.data_oriented
+class CellGrid:
+    """A uniform cell grid over a box, filled by a deterministic counting sort.
+
+    Parameters
+    ----------
+    state : kernels.state.State
+    lo, hi : (3,) float
+        Box [m]; spheres outside it are binned into the border cells (correct, slower).
+    cell_size : float
+        Cell edge [m].
+    period : float
+        Periodic width W [m] in x (0 = none): the box then spans x in [-W/2, W/2) in
+        nx = floor(W / cell_size) columns, nx >= 3 (else ValueError).
+    layout : ALL_SPHERES, LARGE_SMALL or SMALL_ONLY
+        What each cell holds (bucket ``b`` of a sphere: its cell, or 2 x cell + small).
+
+    Raises ValueError when the box needs more than 50 million cells.
+    """
+
+    def __init__(self, state, lo, hi, cell_size, period, layout=ALL_SPHERES):
+        self.state = state
+        self.layout = layout
+        lo = np.array(lo, float)
+        hi = np.array(hi, float)
+        inv_h = np.full(3, 1.0 / cell_size)
+        if period > 0.0:
+            lo[0], hi[0] = -0.5 * period, 0.5 * period
+        dims = np.maximum(1, np.ceil((hi - lo) / cell_size).astype(int))
+        if period > 0.0:
+            nx = int(math.floor(period / cell_size * (1.0 + 1e-12)))
+            if nx < 3:
+                raise ValueError(f"periodic width {period:.4g} m holds fewer than 3 "
+                                 f"neighbour cells of {cell_size:.4g} m (2 x largest radius + "
+                                 f"skin): make it at least {3 * cell_size:.4g} m")
+            dims[0] = nx
+            inv_h[0] = nx / period
+        self.dims_host = tuple(int(d) for d in dims)
+        # storage sizes are rounded up to powers of two and the grid shape is a runtime value,
+        # so that runs of similar size share compiled kernels (a new shape recompiles)
+        n_cells = max(_pow2(int(np.prod(dims))), 1 << 16)
+        if n_cells > 50_000_000:
+            raise ValueError(f"domain: {n_cells} grid cells, the domain is too large for "
+                             f"cells of {cell_size:.3g} m")
+        self.n_buckets = n_cells * (2 if layout == LARGE_SMALL else 1)
+        self.lo = ti.Vector.field(3, ti.f64, shape=())
+        self.inv_h = ti.Vector.field(3, ti.f64, shape=())
+        self.dims = ti.Vector.field(3, ti.i32, shape=())
+        self.lo[None] = lo.tolist()
+        self.inv_h[None] = inv_h.tolist()
+        self.dims[None] = list(self.dims_host)
+        # one extra bucket at the end for spheres that are not alive (or not held)
+        self.count = ti.field(ti.i32, shape=self.n_buckets + 1)
+        self.start = ti.field(ti.i32, shape=self.n_buckets + 2)
+        self.spheres = ti.field(ti.i32, shape=state.capacity)   # sphere indices, bucket order
+        self.bucket = ti.field(ti.i32, shape=state.capacity)
+
+    @ti.func
+    def cell_of(self, x, periodic: ti.template()):
+        c = ti.cast(ti.floor((x - self.lo[None]) * self.inv_h[None]), ti.i32)
+        if ti.static(periodic):
+            c[0] = c[0] % self.dims[None][0]   # Python-style modulo: any x has a column
+        c = ti.min(ti.max(c, 0), self.dims[None] - 1)
+        return c
+
+    @ti.func
+    def flat(self, c):
+        dims = self.dims[None]
+        return (c[0] * dims[1] + c[1]) * dims[2] + c[2]
+
+    @ti.func
+    def neighbour_cell(self, c3, d, periodic: ti.template()):
+        """Flat index of the d-th (0..26) cell of the 3x3x3 block around c3, -1 outside."""
+        cc = c3 + ti.Vector([d // 9 - 1, (d // 3) % 3 - 1, d % 3 - 1])
+        dims = self.dims[None]
+        if ti.static(periodic):
+            cc[0] = cc[0] % dims[0]   # nx >= 3: the three columns are distinct
+        out = -1
+        if (cc >= 0).all() and (cc < dims).all():
+            out = self.flat(cc)
+        return out
+
+    @ti.kernel
+    def bin(self, n: ti.i32, small_radius: ti.f64, periodic: ti.template()):
+        """Counting sort of the live spheres into buckets: integer atomic counts, a serial
+        prefix sum and a serial fill, so a bucket lists its spheres in index order."""
+        s = self.state
+        for b in self.count:
+            self.count[b] = 0
+        for i in range(n):
+            b = self.n_buckets
+            if s.alive[i]:
+                c = self.flat(self.cell_of(s.pos[i], periodic))
+                small = s.radius[i] <= small_radius
+                if ti.static(self.layout == ALL_SPHERES):
+                    b = c
+                if ti.static(self.layout == LARGE_SMALL):
+                    b = 2 * c + ti.cast(small, ti.i32)
+                if ti.static(self.layout == SMALL_ONLY):
+                    if small:
+                        b = c
+            self.bucket[i] = b
+            ti.atomic_add(self.count[b], 1)
+        ti.loop_config(serialize=True)
+        for b in range(self.n_buckets + 2):
+            if b == 0:
+                self.start[0] = 0
+            else:
+                self.start[b] = self.start[b - 1] + self.count[b - 1]
+        ti.loop_config(serialize=True)
+        for i in range(n):
+            b = self.bucket[i]
+            self.spheres[self.start[b + 1] - self.count[b]] = i
+            self.count[b] -= 1
+
+
+def two_level_split(radii, skin, max_radius):
+    """Radius [m] up to which spheres are 'small' and get their own fine grid, or 0.
+
+    The list build scans, for each sphere, the 27 cells around it. With one grid of cells
+    2 R_max + skin, a small sphere among large ones scans far more candidates than can touch
+    it. With two levels (LAMMPS' ``neigh_modify multi`` idea, two classes): small spheres find
+    each other in a grid of cells 2 r_s + skin and the large ones in the large bucket of the
+    coarse grid; large spheres scan the coarse grid. For radii drawn as given (with their
+    multiplicity) and spheres spread evenly, the candidates scanned are proportional to
+
+        two levels: N_s^2 h_f^3 + N_s N_L h_c^3 + N_L N h_c^3,   one level: N^2 h_c^3
+
+    (h_f = 2 r_s + skin, h_c = 2 R_max + skin). Returns the r_s that minimises the first,
+    when it is at most half the second, and 0 (one level) otherwise.
+    """
+    r = np.sort(np.asarray(radii, float).ravel())
+    if len(r) == 0:
+        return 0.0
+    h_c = 2.0 * max_radius + skin
+    n = len(r)
+    best, best_cost = 0.0, 0.5 * n * n * h_c ** 3
+    for r_s in np.unique(r):
+        h_f = 2.0 * r_s + skin
+        if h_f > 0.5 * h_c:
+            break
+        n_s = np.searchsorted(r, r_s, side="right")
+        n_l = n - n_s
+        cost = n_s * n_s * h_f ** 3 + n_s * n_l * h_c ** 3 + n_l * n * h_c ** 3
+        if cost < best_cost:
+            best, best_cost = float(r_s), cost
+    return best
+
+
 @ti.data_oriented
 class Neighbours:
-    """Cell grid + CSR Verlet list for a `kernels.state.State`.
+    """Cell grid(s) + CSR Verlet list for a `kernels.state.State`.
 
     Parameters
     ----------
@@ -67,53 +230,38 @@ class Neighbours:
     period : float
         Periodic width W [m] in x, the box then spans x in [-W/2, W/2) whatever lo, hi say
         (0 = not periodic). Raises ValueError when W holds fewer than 3 cells.
+    small_radius : float
+        Spheres of radius <= this [m] are 'small' and also binned in a fine grid of cells
+        2 small_radius + skin (`two_level_split`); 0 = one grid. Ignored (one grid) when the
+        fine cells would not be at most half the coarse ones, or would be too many.
     """
 
-    def __init__(self, state, lo, hi, cell_size, skin, pair_capacity, period=0.0):
+    def __init__(self, state, lo, hi, cell_size, skin, pair_capacity, period=0.0, small_radius=0.0):
         self.state = state
         self.skin = float(skin)
         self.period = float(period)
         self.periodic = self.period > 0.0
-        lo = np.array(lo, float)
-        hi = np.array(hi, float)
-        inv_h = np.full(3, 1.0 / cell_size)
-        if self.periodic:
-            lo[0], hi[0] = -0.5 * self.period, 0.5 * self.period
-        dims = np.maximum(1, np.ceil((hi - lo) / cell_size).astype(int))
-        if self.periodic:
-            nx = int(math.floor(self.period / cell_size * (1.0 + 1e-12)))
-            if nx < 3:
-                raise ValueError(f"periodic width {self.period:.4g} m holds fewer than 3 "
-                                 f"neighbour cells of {cell_size:.4g} m (2 x largest radius + "
-                                 f"skin): make it at least {3 * cell_size:.4g} m")
-            dims[0] = nx
-            inv_h[0] = nx / self.period
-        self.grid_dims = tuple(int(d) for d in dims)
-        # storage sizes are rounded up to powers of two and the grid shape is a runtime value,
-        # so that runs of similar size share compiled kernels (a new shape recompiles)
-        self.n_cells = max(_pow2(int(np.prod(dims))), 1 << 16)
-        if self.n_cells > 50_000_000:
-            raise ValueError(f"domain: {self.n_cells} grid cells, the domain is too large for "
-                             f"cells of {cell_size:.3g} m")
+        fine_size = 2.0 * small_radius + self.skin
+        self.fine = None
+        if small_radius > 0.0 and fine_size <= 0.5 * cell_size:
+            try:
+                self.fine = CellGrid(state, lo, hi, fine_size, self.period, SMALL_ONLY)
+            except ValueError:   # too many fine cells: one grid
+                self.fine = None
+        self.two_level = self.fine is not None
+        self.small_radius = float(small_radius) if self.two_level else 0.0
+        self.grid = CellGrid(state, lo, hi, cell_size, self.period,
+                             LARGE_SMALL if self.two_level else ALL_SPHERES)
+        self.grid_dims = self.grid.dims_host
         cap = state.capacity
-        self.lo = ti.Vector.field(3, ti.f64, shape=())
-        self.inv_h = ti.Vector.field(3, ti.f64, shape=())
-        self.lo[None] = lo.tolist()
-        self.inv_h[None] = inv_h.tolist()
         self.period_f = ti.field(ti.f64, shape=())     # W [m] (0: not periodic)
         self.inv_period_f = ti.field(ti.f64, shape=())
         self.period_f[None] = self.period
         self.inv_period_f[None] = 1.0 / self.period if self.periodic else 0.0
         self.skin_f = ti.field(ti.f64, shape=())
         self.skin_f[None] = self.skin
-        self.dims = ti.Vector.field(3, ti.i32, shape=())
-        self.dims[None] = list(self.grid_dims)
-        self.n_used_cells = int(np.prod(dims))
-        # one extra bucket at the end for spheres that are not alive
-        self.cell_count = ti.field(ti.i32, shape=self.n_cells + 1)
-        self.cell_start = ti.field(ti.i32, shape=self.n_cells + 2)
-        self.cell_list = ti.field(ti.i32, shape=cap)
-        self.pcell = ti.field(ti.i32, shape=cap)
+        self.small_radius_f = ti.field(ti.f64, shape=())
+        self.small_radius_f[None] = self.small_radius
         self.perm = ti.field(ti.i32, shape=cap)
         self.nbr_count = ti.field(ti.i32, shape=cap)
         self.off = ti.field(ti.i32, shape=cap + 1)
@@ -154,45 +302,6 @@ class Neighbours:
         self.grows += 1
 
     # ----------------------------------------------------------------- kernels
-    @ti.func
-    def cell_of(self, x, periodic: ti.template()):
-        c = ti.cast(ti.floor((x - self.lo[None]) * self.inv_h[None]), ti.i32)
-        if ti.static(periodic):
-            c[0] = c[0] % self.dims[None][0]   # Python-style modulo: any x has a column
-        c = ti.min(ti.max(c, 0), self.dims[None] - 1)
-        return c
-
-    @ti.func
-    def flat(self, c):
-        dims = self.dims[None]
-        return (c[0] * dims[1] + c[1]) * dims[2] + c[2]
-
-    @ti.kernel
-    def _bin(self, n: ti.i32, periodic: ti.template()):
-        s = self.state
-        for c in self.cell_count:
-            self.cell_count[c] = 0
-        for i in range(n):
-            c = self.n_cells
-            if s.alive[i]:
-                c = self.flat(self.cell_of(s.pos[i], periodic))
-            self.pcell[i] = c
-            ti.atomic_add(self.cell_count[c], 1)
-        ti.loop_config(serialize=True)
-        for c in range(self.n_cells + 2):
-            if c == 0:
-                self.cell_start[0] = 0
-            else:
-                self.cell_start[c] = self.cell_start[c - 1] + self.cell_count[c - 1]
-        # serial fill: spheres of a cell in index order, whatever the thread count
-        ti.loop_config(serialize=True)
-        for i in range(n):
-            c = self.pcell[i]
-            self.cell_list[self.cell_start[c + 1] - self.cell_count[c]] = i
-            self.cell_count[c] -= 1
-        for c in range(self.n_cells + 1):
-            self.cell_count[c] = self.cell_start[c + 1] - self.cell_start[c]
-
     @ti.kernel
     def _identity_perm(self, n: ti.i32):
         for i in range(n):
@@ -202,7 +311,7 @@ class Neighbours:
     def _cell_order_perm(self, n: ti.i32):
         # new sphere k is old sphere perm[k]: the k-th in cell order (the caller permutes, re-bins)
         for k in range(n):
-            self.perm[k] = self.cell_list[k]
+            self.perm[k] = self.grid.spheres[k]
 
     @ti.kernel
     def _save_old(self, n: ti.i32, n_pairs: ti.i32, nbr: ti.template(), hist: ti.template(),
@@ -214,55 +323,75 @@ class Neighbours:
             old_hist[k] = hist[k]
 
     @ti.func
-    def _scan_neighbours(self, i, write: ti.template(), nbr: ti.template(), hist: ti.template(),
-                         old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template()):
+    def _consider(self, i, j, cnt, write: ti.template(), nbr: ti.template(), hist: ti.template(),
+                  old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template()):
+        """List candidate j of sphere i if it lies within r_i + r_j + skin and may touch;
+        returns the count of i's listed neighbours so far (entry off[i] + cnt is written)."""
         s = self.state
-        xi = s.pos[i]
-        ri = s.radius[i]
-        bi, ci, li = s.body[i], s.chain[i], s.link[i]
-        ci3 = self.cell_of(xi, periodic)
-        cnt = 0
-        k = 0
-        if ti.static(write):
-            k = self.off[i]
-        dims = self.dims[None]
-        skin = self.skin_f[None]
-        # a dynamic loop over the 27 cells (a static unroll multiplies compile time by 27)
-        for d in range(27):
-            cc = ci3 + ti.Vector([d // 9 - 1, (d // 3) % 3 - 1, d % 3 - 1])
+        if j != i:
+            cut = s.radius[i] + s.radius[j] + self.skin_f[None]
+            r = s.pos[i] - s.pos[j]
             if ti.static(periodic):
-                cc[0] = cc[0] % dims[0]   # nx >= 3: the three columns are distinct
-            if (cc >= 0).all() and (cc < dims).all():
-                c = self.flat(cc)
-                for m in range(self.cell_start[c], self.cell_start[c + 1]):
-                    j = self.cell_list[m]
-                    if j != i:
-                        cut = ri + s.radius[j] + skin
-                        r = xi - s.pos[j]
-                        if ti.static(periodic):
-                            r = min_image(r, self.period_f[None], self.inv_period_f[None])
-                        if r.dot(r) < cut * cut and not excluded(bi, s.body[j], ci, s.chain[j],
-                                                                  li, s.link[j]):
-                            if ti.static(write):
-                                nbr[k] = j
-                                h = ti.Vector([0.0, 0.0, 0.0])
-                                oi = self.perm[i]
-                                oj = self.perm[j]
-                                for q in range(self.old_off[oi], self.old_off[oi + 1]):
-                                    if old_nbr[q] == oj:
-                                        h = old_hist[q]
-                                hist[k] = h
-                                k += 1
-                            cnt += 1
+                r = min_image(r, self.period_f[None], self.inv_period_f[None])
+            if r.dot(r) < cut * cut and not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j],
+                                                      s.link[i], s.link[j]):
+                if ti.static(write):
+                    k = self.off[i] + cnt
+                    nbr[k] = j
+                    h = ti.Vector([0.0, 0.0, 0.0])
+                    oi = self.perm[i]
+                    oj = self.perm[j]
+                    for q in range(self.old_off[oi], self.old_off[oi + 1]):
+                        if old_nbr[q] == oj:
+                            h = old_hist[q]
+                    hist[k] = h
+                cnt += 1
+        return cnt
+
+    @ti.func
+    def _scan_neighbours(self, i, write: ti.template(), nbr: ti.template(), hist: ti.template(),
+                         old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template(),
+                         two_level: ti.template()):
+        """Candidates of sphere i: the 27 coarse cells around it (their large spheres only if i
+        is small and the fine grid holds the small ones), then, for a small i, the 27 fine cells."""
+        g = self.grid
+        small = self.state.radius[i] <= self.small_radius_f[None]
+        c3 = g.cell_of(self.state.pos[i], periodic)
+        cnt = 0
+        # dynamic loops over the 27 cells (a static unroll multiplies compile time by 27)
+        for d in range(27):
+            c = g.neighbour_cell(c3, d, periodic)
+            if c >= 0:
+                m0 = g.start[c]
+                m1 = g.start[c + 1]
+                if ti.static(two_level):   # buckets 2c (large) and 2c + 1 (small)
+                    m0 = g.start[2 * c]
+                    m1 = g.start[2 * c + 2]
+                    if small:
+                        m1 = g.start[2 * c + 1]
+                for m in range(m0, m1):
+                    cnt = self._consider(i, g.spheres[m], cnt, write, nbr, hist, old_nbr, old_hist,
+                                         periodic)
+        if ti.static(two_level):
+            if small:
+                f = self.fine
+                f3 = f.cell_of(self.state.pos[i], periodic)
+                for d in range(27):
+                    c = f.neighbour_cell(f3, d, periodic)
+                    if c >= 0:
+                        for m in range(f.start[c], f.start[c + 1]):
+                            cnt = self._consider(i, f.spheres[m], cnt, write, nbr, hist, old_nbr,
+                                                 old_hist, periodic)
         return cnt
 
     @ti.kernel
     def _count(self, n: ti.i32, pair_capacity: ti.i32, nbr: ti.template(), hist: ti.template(),
-               old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template()) -> ti.i32:
+               old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template(),
+               two_level: ti.template()) -> ti.i32:
         for i in range(n):
             c = 0
             if self.state.alive[i]:
-                c = self._scan_neighbours(i, False, nbr, hist, old_nbr, old_hist, periodic)
+                c = self._scan_neighbours(i, False, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.nbr_count[i] = c
         ti.loop_config(serialize=True)
         for i in range(n + 1):
@@ -278,10 +407,10 @@ class Neighbours:
 
     @ti.kernel
     def _fill(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
-              old_hist: ti.template(), periodic: ti.template()):
+              old_hist: ti.template(), periodic: ti.template(), two_level: ti.template()):
         for i in range(n):
             if self.state.alive[i]:
-                self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic)
+                self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.x_ref[i] = self.state.pos[i]
         self.max_disp2[None] = 0.0
 
@@ -296,7 +425,10 @@ class Neighbours:
         self._save_old(n, self.n_pairs, *self.fields())
 
     def bin(self):
-        self._bin(self.state.n, self.periodic)
+        n = self.state.n
+        self.grid.bin(n, self.small_radius, self.periodic)
+        if self.two_level:
+            self.fine.bin(n, self.small_radius, self.periodic)
 
     def build_lists(self, resorted=False):
         """Count, check capacity, fill. Returns False (and sets `overflow`) when the storage was
@@ -304,10 +436,10 @@ class Neighbours:
         n = self.state.n
         if not resorted:
             self._identity_perm(n)
-        total = self._count(n, self.pair_capacity, *self.fields(), self.periodic)
+        total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level)
         if total > self.pair_capacity:
             return False, total
-        self._fill(n, *self.fields(), self.periodic)
+        self._fill(n, *self.fields(), self.periodic, self.two_level)
         self.n_pairs = total
         self.builds += 1
         return True, total

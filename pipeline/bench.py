@@ -1,5 +1,7 @@
 """`screenlab bench dem`: particle-steps per second of the standard bed (docs/benchmarks.md), 1 and 2 threads,
 compile time apart, per-phase split, and the same bed in LIGGGHTS when it is installed;
+``--bed bidisperse``: 3 mm spheres among 20 mm ones (7 % by number), the size ratio of the
+studies' CCF and roots, timed with one neighbour grid and with two (`kernels.neighbour`);
 ``--bed quick``: the default study's own bed (root clumps and CCF on the periodic strip).
 
 Standard bed: spheres of 4 mm (E = 5 MPa, nu = 0.3, rho = 1100, e = 0.5, mu = 0.5, mu_r = 0.01)
@@ -52,12 +54,54 @@ def bed_geometry(n):
     return pos, W, L
 
 
-def bed_scenario(n):
-    """The standard bed as a Scenario (deck frame = world frame at rest)."""
+LARGE_RADIUS = 0.01     # [m] bidisperse bed: 20 mm spheres ...
+SMALL_RADIUS = 0.0015   # [m] ... among 3 mm ones
+LARGE_SHARE = 0.07      # [-] by number
+LARGE_SPACING = 0.023   # [m] lattice of the large spheres
+
+
+def bidisperse_geometry(n):
+    """n spheres, 7 % of radius 10 mm on a 23 mm lattice of 4 layers, the rest of radius
+    1.5 mm at random points of a 3.15 mm lattice clear of them (drawn with default_rng(0)):
+    (positions (n, 3) plate frame, radii (n,), width, length)."""
+    from scipy.spatial import cKDTree
+
+    n_l = max(1, int(round(LARGE_SHARE * n)))
+    n_s = n - n_l
+    a = LARGE_SPACING
+    nx = max(2, int(round(math.sqrt(math.ceil(n_l / 4) / 2.0))))
+    ny = math.ceil(math.ceil(n_l / 4) / nx)
+    W, L = nx * a, ny * a
+    k = np.arange(n_l)
+    big = np.stack([(k % nx + 0.5) * a - W / 2, ((k // nx) % ny + 0.5) * a - L / 2,
+                    LARGE_RADIUS + 1e-4 + (k // (nx * ny)) * a], axis=1)
+    h = 2.1 * SMALL_RADIUS
+    pts = np.empty((0, 3))
+    top = big[:, 2].max() + LARGE_RADIUS
+    while len(pts) < n_s:   # lattice points clear of the large spheres, more layers if needed
+        axes = [np.arange(-W / 2 + SMALL_RADIUS, W / 2 - SMALL_RADIUS, h),
+                np.arange(-L / 2 + SMALL_RADIUS, L / 2 - SMALL_RADIUS, h),
+                np.arange(SMALL_RADIUS + 1e-4, top, h)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        dist, _ = cKDTree(big).query(grid)
+        pts = grid[dist > LARGE_RADIUS + SMALL_RADIUS + 1e-4]
+        top += 4 * h
+    rng = np.random.default_rng(0)
+    small = pts[np.sort(rng.choice(len(pts), n_s, replace=False))]
+    return (np.vstack([big, small]), np.r_[np.full(n_l, LARGE_RADIUS), np.full(n_s, SMALL_RADIUS)],
+            W, L)
+
+
+def bed_scenario(n, bed="standard"):
+    """The standard or bidisperse bed as a Scenario (deck frame = world frame at rest):
+    (scenario, positions in the plate frame, radii, width, length)."""
     from kernels.deck import inclined_rot
     from pipeline.scenario import Particles, parse_scenario
 
-    local, W, L = bed_geometry(n)
+    if bed == "bidisperse":
+        local, radii, W, L = bidisperse_geometry(n)
+    else:
+        (local, W, L), radii = bed_geometry(n), np.full(n, RADIUS)
     pos = local @ inclined_rot(math.radians(INCL_DEG)).T
     data = {
         "dem": {"duration": 1.0, "rayleigh_fraction": 0.05, "output_interval": 1.0,
@@ -76,8 +120,8 @@ def bed_scenario(n):
         "particles": [{"material": "bead", "radius": RADIUS, "position": pos[0].tolist()}],
     }
     sc = parse_scenario(data)
-    parts = Particles(("bead",) * n, np.full(n, RADIUS), pos, np.zeros((n, 3)), np.zeros((n, 3)))
-    return dataclasses.replace(sc, particles=parts), local, W, L
+    parts = Particles(("bead",) * n, radii, pos, np.zeros((n, 3)), np.zeros((n, 3)))
+    return dataclasses.replace(sc, particles=parts), local, radii, W, L
 
 
 def period_steps(dt):
@@ -86,7 +130,7 @@ def period_steps(dt):
     return int(round(1.0 / (FREQ * dt)))
 
 
-def _settled_state(n, settle_s):
+def _settled_state(n, settle_s, bed="standard"):
     """Settle the bed with 2 threads for a whole number of periods (at least settle_s); return
     the scenario, (pos, vel, omega) by id and the time."""
     import taichi as ti
@@ -94,7 +138,7 @@ def _settled_state(n, settle_s):
     from kernels import init_taichi
     from pipeline.dem import Simulation
 
-    sc = bed_scenario(n)[0]
+    sc = bed_scenario(n, bed)[0]
     init_taichi(threads=2)
     try:
         sim = Simulation(sc)
@@ -107,8 +151,9 @@ def _settled_state(n, settle_s):
     return sc, state, t
 
 
-def time_taichi(sc, state, t0, threads, steps, phase_steps=50):
-    """Rates of one case: dict with compile_s, rate (particle-steps/s), phase shares."""
+def time_taichi(sc, state, t0, threads, steps, phase_steps=50, grid="auto"):
+    """Rates of one case: dict with compile_s, rate (particle-steps/s), phase shares; ``grid``
+    is the scenario's dem.neighbour_grid (auto or single)."""
     import taichi as ti
 
     from kernels import init_taichi
@@ -116,7 +161,7 @@ def time_taichi(sc, state, t0, threads, steps, phase_steps=50):
 
     init_taichi(threads=threads)
     try:
-        sim = Simulation(sc)
+        sim = Simulation(dataclasses.replace(sc, dem=dataclasses.replace(sc.dem, neighbour_grid=grid)))
         pos, vel, om = state
         sim.engine.state.upload(pos=pos, vel=vel, omega=om)
         sim.engine._need_build = True
@@ -145,7 +190,8 @@ def time_taichi(sc, state, t0, threads, steps, phase_steps=50):
         out_s = time.perf_counter() - o0
         phases = {k: v / phase_steps for k, v in eng.timers.items()}
         phases["host"] = ph_wall / phase_steps - sum(phases.values())
-        return {"n": n, "threads": threads, "compile_s": compile_s,
+        return {"n": n, "threads": threads, "grid": grid, "two_level": eng.nb.two_level,
+                "compile_s": compile_s,
                 "rate": n * steps / wall, "step_ms": 1e3 * wall / steps,
                 "phase_ms": {k: 1e3 * v for k, v in phases.items()},
                 "output_ms_per_snapshot": 1e3 * out_s, "list_builds": eng.nb.builds}
@@ -254,9 +300,11 @@ def _stl_box(W, L, H):
     return "\n".join(out) + "\n"
 
 
-def liggghts_input(state, W, L, dt, steps):
+def liggghts_input(state, radii, W, L, dt, steps):
     """Data file, input script and STL of the bed, in the deck's (plate) frame, from the settled
-    Taichi state (positions, velocities, spins), so both codes time the same state."""
+    Taichi state (positions, velocities, spins), so both codes time the same state. The skin is
+    Taichi's (0.2 x the largest radius); a bed of several sizes uses LIGGGHTS' size-aware
+    ``neighbor ... multi`` binning."""
     from kernels.deck import inclined_rot
 
     a = math.radians(INCL_DEG)
@@ -270,8 +318,9 @@ def liggghts_input(state, W, L, dt, steps):
             f"{min(lo[0], -W / 2 - 0.01):.6g} {max(hi[0], W / 2 + 0.01):.6g} xlo xhi",
             f"{min(lo[1], -L / 2 - 0.01):.6g} {max(hi[1], L / 2 + 0.01):.6g} ylo yhi",
             f"-0.01 {max(hi[2], H):.6g} zlo zhi", "", "Atoms", ""]
-    data += [f"{k + 1} 1 {2 * RADIUS:.6g} 1100 {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}"
-             for k, p in enumerate(pos)]
+    data += [f"{k + 1} 1 {2 * r:.6g} 1100 {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}"
+             for k, (p, r) in enumerate(zip(pos, radii))]
+    style = "multi" if np.ptp(radii) > 0 else "bin"
     data += ["", "Velocities", ""]
     data += [f"{k + 1} {v[0]:.12g} {v[1]:.12g} {v[2]:.12g} {w[0]:.12g} {w[1]:.12g} {w[2]:.12g}"
              for k, (v, w) in enumerate(zip(vel, om))]
@@ -283,7 +332,7 @@ newton off
 communicate single vel yes
 units si
 read_data bed.data
-neighbor {0.2 * RADIUS:.6g} bin
+neighbor {0.2 * np.max(radii):.6g} {style}
 neigh_modify delay 0
 hard_particles yes
 fix m1 all property/global youngsModulus peratomtype 5e6 2e11
@@ -305,12 +354,12 @@ run {steps}
     return "\n".join(data) + "\n", script, _stl_box(W, L, H)
 
 
-def time_liggghts(state, W, L, threads, steps, dt):
+def time_liggghts(state, radii, W, L, threads, steps, dt):
     """Run LIGGGHTS from the settled state with `threads` MPI ranks; particle-steps/s."""
     exe = liggghts_command()
     if exe is None:
         return None
-    data, script, stl = liggghts_input(state, W, L, dt, steps)
+    data, script, stl = liggghts_input(state, radii, W, L, dt, steps)
     with tempfile.TemporaryDirectory() as tmp:
         for name, text in (("bed.data", data), ("in.bed", script), ("box.stl", stl)):
             with open(os.path.join(tmp, name), "w") as f:
@@ -341,10 +390,14 @@ def run_bench(args):
     if args.bed == "quick":
         return run_quick_bench(args)
     settle = args.settle if args.settle is not None else 0.05
+    # the bidisperse bed is timed with one grid and with two, from the same state
+    grids = ("single", "auto") if args.bed == "bidisperse" else ("auto",)
     rows = []
     lig_rows = []
     use_lig = not args.no_liggghts and liggghts_command() is not None
-    print(f"standard bed: 4 mm spheres, 15 deg deck, z 0.5 mm at 46.6 Hz, dt = 5 % Rayleigh; "
+    what = ("standard bed: 4 mm spheres" if args.bed == "standard" else
+            "bidisperse bed: 3 mm spheres among 20 mm ones (7 % by number)")
+    print(f"{what}, 15 deg deck, z 0.5 mm at 46.6 Hz, dt = 5 % Rayleigh; "
           f"settle >= {settle} s (whole periods), then both codes time the same state "
           f"over {'one period' if not args.steps else f'{args.steps} steps'}")
     if not use_lig:
@@ -353,42 +406,56 @@ def run_bench(args):
     from pipeline.dem import choose_time_step
 
     for n in args.sizes:
-        sc, state, t0 = _settled_state(n, settle)
+        sc, state, t0 = _settled_state(n, settle, args.bed)
         dt = choose_time_step(sc, []).dt
         steps = args.steps or period_steps(dt)
-        W, L = sc.deck.width, sc.deck.length
+        W, L, radii = sc.deck.width, sc.deck.length, sc.particles.radius
         for th in args.threads:
             # best of --repeat runs of each code, alternating (the machine is shared: the
             # least disturbed run is the closest to the code's own speed)
-            tries, lig_tries = [], []
+            tries = {g: [] for g in grids}
+            lig_tries = []
             for _ in range(max(1, args.repeat)):
-                tries.append(time_taichi(sc, state, t0, th, steps, phase_steps=steps))
+                for g in grids:
+                    tries[g].append(time_taichi(sc, state, t0, th, steps, phase_steps=steps, grid=g))
                 if use_lig:
-                    lr = time_liggghts(state, W, L, th, steps, dt)
+                    lr = time_liggghts(state, radii, W, L, th, steps, dt)
                     if lr is not None:
                         lig_tries.append(lr)
-            r = max(tries, key=lambda x: x["rate"])
-            r["rates_all"] = [x["rate"] for x in tries]
-            rows.append(r)
-            ph = r["phase_ms"]
-            line = (f"N={n:6d} threads={th}: {r['rate'] / 1e6:6.2f} M particle-steps/s "
-                    f"({r['step_ms']:.2f} ms/step), compile+first step {r['compile_s']:.1f} s; "
-                    f"per step [ms]: " + ", ".join(f"{k} {v:.3f}" for k, v in ph.items())
-                    + f"; snapshot {r['output_ms_per_snapshot']:.1f} ms")
+            lr = None
             if lig_tries:
                 lr = max(lig_tries, key=lambda x: x["rate"])
                 lr["rates_all"] = [x["rate"] for x in lig_tries]
                 lig_rows.append(lr)
-                line += (f" | LIGGGHTS {lr['rate'] / 1e6:.2f} M/s, ratio taichi/liggghts "
-                         f"{r['rate'] / lr['rate']:.2f}")
-            if len(tries) > 1:
-                line += (" | all runs [M/s]: taichi "
-                         + ", ".join(f"{x / 1e6:.2f}" for x in r["rates_all"])
-                         + ("; liggghts " + ", ".join(f"{x['rate'] / 1e6:.2f}" for x in lig_tries)
-                            if lig_tries else ""))
-            print(line, flush=True)
+            best = {}
+            for g in grids:
+                r = best[g] = max(tries[g], key=lambda x: x["rate"])
+                r["rates_all"] = [x["rate"] for x in tries[g]]
+                rows.append(r)
+                print(_bench_line(args.bed, n, th, r, lr), flush=True)
+            if len(grids) > 1:
+                print(f"N={n:6d} threads={th}: two grids / one grid = "
+                      f"{best['auto']['rate'] / best['single']['rate']:.2f}", flush=True)
     if args.json:
         from pipeline.output import write_json
 
-        write_json(args.json, {"taichi": rows, "liggghts": lig_rows})
+        write_json(args.json, {"bed": args.bed, "taichi": rows, "liggghts": lig_rows})
     return 0
+
+
+def _bench_line(bed, n, threads, r, lr):
+    """One printed row: rate, compile time, per-phase split, LIGGGHTS and the ratio."""
+    ph = r["phase_ms"]
+    grid = f" grid={'two' if r['two_level'] else 'one'}" if bed == "bidisperse" else ""
+    line = (f"N={n:6d} threads={threads}{grid}: {r['rate'] / 1e6:6.2f} M particle-steps/s "
+            f"({r['step_ms']:.2f} ms/step), compile+first step {r['compile_s']:.1f} s; "
+            f"per step [ms]: " + ", ".join(f"{k} {v:.3f}" for k, v in ph.items())
+            + f"; snapshot {r['output_ms_per_snapshot']:.1f} ms, {r['list_builds']} list builds")
+    if lr is not None:
+        line += (f" | LIGGGHTS {lr['rate'] / 1e6:.2f} M/s, ratio taichi/liggghts "
+                 f"{r['rate'] / lr['rate']:.2f}")
+    if len(r["rates_all"]) > 1:
+        line += " | all runs [M/s]: taichi " + ", ".join(f"{x / 1e6:.2f}" for x in r["rates_all"])
+        if lr is not None:
+            line += "; liggghts " + ", ".join(f"{x / 1e6:.2f}" for x in lr["rates_all"])
+    return line

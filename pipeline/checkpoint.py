@@ -32,8 +32,9 @@ import numpy as np
 
 _STATE = ("pos", "vel", "omega", "force", "torque", "radius", "inv_mass", "inv_inertia", "mat", "body",
           "chain", "link", "alive", "pid")
-_NB = ("nbr", "hist", "old_nbr", "old_hist", "off", "old_off", "x_ref", "nbr_count", "cell_count",
-       "cell_start", "cell_list", "pcell", "perm", "max_disp2")
+# the Verlet list and its reference positions; the grids, the permutation and the previous list
+# are rebuilt at every list build before they are read
+_NB = ("nbr", "hist", "off", "x_ref", "max_disp2")
 _ENGINE = ("wall_hist", "wall_touch", "deck_cand")   # deck_cand: per-sphere deck-contact candidates
 FORMAT = 2   # 1: spheres only; 2: + clumps, fibres and the Simulation's host state
 

@@ -397,14 +397,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: `bench dem`")
     p.add_argument("what", choices=["dem"])
     p.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 50000],
-                   help="sphere counts of the standard bed")
+                   help="sphere counts of the standard or bidisperse bed")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--steps", type=int, default=0, help="timed steps per case (default: one "
                    "vibration period, 2641 steps)")
     p.add_argument("--settle", type=float, default=None, help="settling time before timing [s] "
                    "(default 0.05 s; 1.5 s for --bed quick)")
-    p.add_argument("--bed", choices=["standard", "quick"], default="standard",
-                   help="standard: the sphere bed of docs/benchmarks.md; quick: the default "
+    p.add_argument("--bed", choices=["standard", "bidisperse", "quick"], default="standard",
+                   help="standard: the sphere bed of docs/benchmarks.md; bidisperse: 3 mm among "
+                   "20 mm spheres, timed with one neighbour grid and with two; quick: the default "
                    "study's root clumps and CCF, timed with both launch paths")
     p.add_argument("--study", help="--bed quick: the study whose coupled run gives the bed "
                    "(default studies/tlivs_quick.yaml)")

@@ -352,9 +352,10 @@ class Simulation:
     """
 
     def __init__(self, sc: Scenario, capacity=None, pair_capacity=None, body_capacity=None,
-                 bond_capacity=None, regions=None):
+                 bond_capacity=None, regions=None, radii=None):
         from kernels.contact import damping_beta, effective_moduli
         from kernels.engine import Engine
+        from kernels.neighbour import two_level_split
 
         self.sc = sc
         names = list(sc.materials)
@@ -372,10 +373,15 @@ class Simulation:
         r_max, skin = grid_sizes(sc)
         lo, hi = self._domain(r_max)
         self.domain = (lo, hi)   # the engine's box [m]; spheres below lo[2] are frozen
+        small = 0.0
+        if sc.dem.neighbour_grid == "auto":
+            small = two_level_split(np.concatenate([all_r, np.asarray(radii if radii is not None else [], float)]),
+                                    skin, r_max)
         self.engine = Engine(max(capacity or len(all_r), 1), lo, hi, r_max, skin=skin,
                              clamp_normal_force=sc.dem.clamp_normal_force,
                              rolling_model=sc.dem.rolling_model, resort_every=sc.dem.resort_every,
-                             pair_capacity=pair_capacity, period_x=self.period or None)
+                             pair_capacity=pair_capacity, period_x=self.period or None,
+                             small_radius=small)
         M = len(names)
         tabs = {k: np.zeros((M, M)) for k in ("E", "G", "beta", "mu", "mu_r", "gamma")}
         for i, a in enumerate(names):

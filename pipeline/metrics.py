@@ -76,7 +76,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import DOF_NAMES
-from pipeline.stop_rule import EMPTY
+from pipeline.stop_rule import FINAL
 from pipeline.config import ConfigError
 
 PRODUCT = "ginseng"   # default product: the species that should report to the overflow ([TLIVS])
@@ -1122,7 +1122,7 @@ class RunMetrics:
                "T90 [s]": time_to_fraction(acc, product, "discharged", 0.9),
                "fines_passage_rate [1/s]": passage_hazard(acc, fines, self.window)}
         if self.eta_at is not None:   # known after the end only where nothing was left to move
-            ok = self.eta_at <= acc.t_end + 1e-12 or self.stop == EMPTY
+            ok = self.eta_at <= acc.t_end + 1e-12 or self.stop in FINAL
             row["product_recovery_at [-]"] = (float(outcome_curve(acc, product, "discharged", [self.eta_at])[0])
                                               if ok else float("nan"))
         row.update(self.measures)

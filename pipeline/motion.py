@@ -77,6 +77,11 @@ class DeckMotion:
             active[as_dof(d, "dof")] = True
         return replace(self, active=active)
 
+    @property
+    def is_still(self) -> bool:
+        """True when no active DOF has a non-zero amplitude (the deck never moves)."""
+        return not np.any(self.amplitude[:, self.active] != 0.0)
+
     # ------------------------------------------------------------------ evaluation
     def _series(self, t, derivative: int) -> np.ndarray:
         t = np.asarray(t, float)

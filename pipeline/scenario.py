@@ -24,6 +24,8 @@ dem.domain                  {min: [3], max: [3]} neighbour-grid box; spheres fal
                             min z are frozen and leave the contact search. Default: deck and
                             particles plus margins.
 dem.resort_every            re-sort spheres in cell order every N list builds (default 25, 0 off)
+dem.neighbour_grid          auto (default: a second, fine grid for the small spheres when the
+                            radii make the list build cheaper, kernels.neighbour) | single
 interactions[k].surface_energy  JKR surface energy gamma [J/m^2] >= 0 (default 0: no cohesion),
                             EDEM "Hertz-Mindlin with JKR" between particles (not deck contacts);
                             see kernels.contact.jkr_hertz_mindlin
@@ -112,6 +114,7 @@ class DemSettings:
     domain_max: np.ndarray | None   # (3,) [m]
     resort_every: int
     local_damping: float = 0.0      # [-] Cundall alpha on fibre spheres (0 = off)
+    neighbour_grid: str = "auto"    # auto | single (kernels.neighbour.two_level_split)
 
 
 @dataclass(frozen=True)
@@ -211,13 +214,16 @@ def _bool(value, key):
     return value
 
 
+NEIGHBOUR_GRIDS = ("auto", "single")
+
+
 def parse_dem(data) -> DemSettings:
     where = "dem"
     if not isinstance(data, dict):
         raise ConfigError(where, "must be a mapping")
     check_keys(data, {"duration", "time_step", "rayleigh_fraction", "output_interval", "gravity",
                       "skin", "clamp_normal_force", "rolling_model", "min_steps_per_contact",
-                      "domain", "resort_every", "local_damping"}, where)
+                      "domain", "resort_every", "local_damping", "neighbour_grid"}, where)
     duration = as_float(require(data, "duration", where), "dem.duration", positive=True)
     out = as_float(require(data, "output_interval", where), "dem.output_interval", positive=True)
     has_dt = data.get("time_step") is not None
@@ -256,8 +262,12 @@ def parse_dem(data) -> DemSettings:
     alpha = as_float(data.get("local_damping", 0.0), "dem.local_damping", nonnegative=True)
     if alpha >= 1.0:
         raise ConfigError("dem.local_damping", f"must lie in [0, 1), got {alpha:g}")
+    grid = data.get("neighbour_grid", "auto")
+    if grid not in NEIGHBOUR_GRIDS:
+        raise ConfigError("dem.neighbour_grid", f"unknown grid {grid!r}; use one of "
+                          f"{', '.join(NEIGHBOUR_GRIDS)}")
     return DemSettings(duration, out, dt, rf, gravity, skin, clamp, rolling, msc, dmin, dmax,
-                       resort, alpha)
+                       resort, alpha, grid)
 
 
 def parse_materials(data) -> dict[str, Material]:

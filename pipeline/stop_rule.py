@@ -17,7 +17,10 @@ Study keys (``dem.until``; all optional, a rule applies when its keys are given)
       measure_window: 2.0       # [s] ... then run this much longer and stop (default 0)
 
 Independently of these keys a run stops when every particle of its feed plan has been fed and
-has left the top deck ("the top deck is empty").
+has left the top deck ("the top deck is empty"), and a run on a still deck stops once every
+particle has been fed and the bed is at rest: at two successive output frames no particle moves
+faster than 1 mm/s or turns faster than 0.1 rad/s. Static friction then holds every particle
+where it is, so no measure can change any more (a bed that creeps or rolls keeps running).
 """
 
 from __future__ import annotations
@@ -97,7 +100,27 @@ def _steady(t: float, rule: StopRule, species, mass, feed_time, left_at) -> bool
     return True
 
 
-EMPTY = "the top deck is empty"   # stop reason after which no measure can change
+EMPTY = "the top deck is empty"   # stop reasons after which no measure can change ...
+REST = "the bed is at rest on a still deck"
+FINAL = (EMPTY, REST)
+REST_SPEED = 1e-3   # [m/s] ... the bed is at rest below this speed ...
+REST_SPIN = 0.1     # [rad/s] ... and this angular speed, at two successive output frames
+
+
+def bed_motion(frame) -> np.ndarray:
+    """(largest speed [m/s], largest angular speed [rad/s]) of the particles of an output frame
+    (columns vx, vy, vz, wx, wy, wz); zeros for an empty frame."""
+    if len(frame) == 0:
+        return np.zeros(2)
+    v = np.sqrt(frame["vx"] ** 2 + frame["vy"] ** 2 + frame["vz"] ** 2)
+    w = np.sqrt(frame["wx"] ** 2 + frame["wy"] ** 2 + frame["wz"] ** 2)
+    return np.array([float(np.max(v)), float(np.max(w))])
+
+
+def at_rest(motion_now, motion_before) -> bool:
+    """True when both frames' `bed_motion` lie below REST_SPEED and REST_SPIN."""
+    limit = np.array([REST_SPEED, REST_SPIN])
+    return bool(np.all(np.asarray(motion_now) < limit) and np.all(np.asarray(motion_before) < limit))
 
 
 @dataclass(frozen=True)
@@ -110,7 +133,7 @@ class Stop:
 
 
 def stop_reason(t: float, rule: StopRule, product: str, species, mass, feed_time, left_at,
-                frame_times) -> Stop | None:
+                frame_times, resting: bool = False) -> Stop | None:
     """Why the run stops at output time ``t`` [s] (a :class:`Stop`), or None to go on.
 
     Parameters
@@ -122,11 +145,14 @@ def stop_reason(t: float, rule: StopRule, product: str, species, mass, feed_time
         called at every output time, so each output time is tested once, and the run stops at
         the first output time ``measure_window`` after the first steady one (also after a
         resume: the earlier ones were tested before and were not steady).
+    resting : the deck is still and the bed is `at_rest`
     """
     fed = feed_time <= t + 1e-12
     left = left_at <= t + 1e-12
     if fed.all() and left.all():
         return Stop(EMPTY)
+    if fed.all() and resting:
+        return Stop(REST)
     if rule.product_fraction is not None:
         is_p = species == product
         total = float(mass[is_p].sum())

@@ -912,14 +912,17 @@ def build_scenario(spec: Stage2Spec, motion: DeckMotion | None, seed: int, plan:
 
 def feed_simulation(sc, plan: FeedPlan, feed: Feed):
     """The `pipeline.dem.Simulation` of a run's scenario, with room for the whole feed plan:
-    its spheres, clumps and fibre bonds, and the feed box as a region of the domain."""
+    its spheres, clumps and fibre bonds, the feed box as a region of the domain, and every
+    sphere's radius for the neighbour grids."""
     from pipeline.dem import Simulation
 
     members = plan_members(plan)
     kinds = np.array(["sphere" if t == "" else plan.templates[t].kind for t in plan.template])
+    radii = np.concatenate([[r] if t == "" else plan.templates[t].local_spheres()[1]
+                            for t, r in zip(plan.template, plan.radius)])
     return Simulation(sc, capacity=int(members.sum()), body_capacity=int(np.sum(kinds != "sphere")),
                       bond_capacity=int(np.sum((members - 1)[kinds == "fibre"])),
-                      regions=[feed.box_min, feed.box_max])
+                      regions=[feed.box_min, feed.box_max], radii=radii)
 
 
 def plan_members(plan: FeedPlan) -> np.ndarray:
@@ -1025,7 +1028,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     from pipeline.accounting import Detector, deck_pose, geometry_from_plates
     from pipeline.dem import PARQUET_COLUMNS, check_scenario, write_vtk
     from pipeline.metrics import write_run_tables
-    from pipeline.stop_rule import left_times, stop_reason
+    from pipeline.stop_rule import at_rest, bed_motion, left_times, stop_reason
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -1125,12 +1128,17 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
         flush()
         arrays = CK.engine_state(sim)
         arrays.update(det.state())
-        arrays.update(key=np.array(key), segments=np.array(segments),
+        arrays.update(key=np.array(key), segments=np.array(segments), motion_before=motion_before,
                       wall_s=np.array(wall_before + time.perf_counter() - t_wall))
         CK.save(ck_path, arrays)
 
     stop = {"signal": None}
     stop_why = None   # the stop rule's reason (pipeline/stop_rule.py), None: runs to dem.duration
+    still = m.is_still
+    # the bed's motion at the last output frame (the rest rule compares two frames)
+    motion_before = np.full(2, np.inf)
+    if resumed_from is not None and "motion_before" in latest.data:
+        motion_before = np.asarray(latest.data["motion_before"], float)
     old = {}
     if threading.current_thread() is threading.main_thread():
         def handler(signum, _frame):
@@ -1158,8 +1166,11 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
                 frames.append(frame())
                 left_times(len(info), det.rows[seen:], left_at)
                 seen = len(det.rows)
+                motion_now = bed_motion(frames[-1])
                 stop_why = stop_reason(sim.time, spec.until, spec.product, species, mass, fed_at, left_at,
-                                       np.arange(0, k + 1, out_every) * dt)
+                                       np.arange(0, k + 1, out_every) * dt,
+                                       resting=still and at_rest(motion_now, motion_before))
+                motion_before = motion_now
                 if stop_why is not None:
                     break
             if k % ckpt_every == 0 and k < n_total:

@@ -4,6 +4,7 @@ redoes the step, and the list skips clump members and bonded fibre neighbours.""
 
 
 import numpy as np
+import pytest
 
 from dem_beads import E, NU, RHO, bead_materials
 from pipeline.dem import Simulation
@@ -153,6 +154,91 @@ def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
     p = eng.state.pos.to_numpy()[:n]
     assert np.array_equal(p[:4], pos[:4])         # clump members: left to the clump integrator
     assert np.all(p[4:, 2] < pos[4:, 2])           # free spheres fall
+
+
+@pytest.mark.parametrize("period", [0.0, 0.12])
+def test_two_level_list_matches_brute_force(taichi, period):
+    """A bidisperse cloud (1.5 mm spheres among 10 mm ones), with and without a periodic
+    width: the two-level grids list exactly the pairs within r_i + r_j + skin (minimum image)."""
+    from kernels.engine import Engine
+    from kernels.neighbour import two_level_split
+
+    rng = np.random.default_rng(2)
+    n_s, n_l = 600, 30
+    n = n_s + n_l
+    box = np.array([0.12, 0.08, 0.04])
+    pos = rng.uniform(0, 1, (n, 3)) * box - [0.06, 0.04, 0.0]
+    rad = np.r_[rng.uniform(0.0013, 0.0017, n_s), rng.uniform(0.008, 0.01, n_l)]
+    skin = 0.002
+    small = two_level_split(rad, skin, rad.max())
+    assert 0.0016 < small < 0.0017   # all small spheres in the fine grid
+    eng = Engine(n, lo=[-0.07, -0.05, -0.01], hi=[0.07, 0.05, 0.07], max_radius=rad.max(),
+                 skin=skin, period_x=period or None, small_radius=small)
+    assert eng.nb.two_level
+    eng.state.set_pair_table(*([np.zeros((1, 1))] * 5))
+    eng.set_particles(pos=pos, vel=np.zeros((n, 3)), omega=np.zeros((n, 3)), radius=rad,
+                      inv_mass=np.ones(n), inv_inertia=np.ones(n), mat=np.zeros(n, int))
+    eng.resort_every = 0
+    eng.rebuild()
+    off = eng.nb.off.to_numpy()[: n + 1]
+    nbr = eng.nb.nbr.to_numpy()
+    got = [(i, int(j)) for i in range(n) for j in nbr[off[i]:off[i + 1]]]
+    d = pos[:, None, :] - pos[None, :, :]
+    if period:
+        d[..., 0] -= period * np.round(d[..., 0] / period)
+    near = np.linalg.norm(d, axis=2) < rad[:, None] + rad[None, :] + skin
+    np.fill_diagonal(near, False)
+    assert len(got) == len(set(got))
+    assert set(got) == set(zip(*np.nonzero(near)))
+    assert near[:n_s, :n_s].sum() > 200 and near[:n_s, n_s:].sum() > 50   # both kinds of pair
+
+
+def test_two_level_split_only_where_it_pays():
+    """One size: one grid. 3 mm among 20 mm spheres (7 % by number): the small ones get a fine
+    grid. Similar sizes (1.5-2.5 mm): one grid (fine cells would not be half the coarse)."""
+    from kernels.neighbour import two_level_split
+
+    assert two_level_split(np.full(100, 0.002), 0.0004, 0.002) == 0.0
+    r = np.r_[np.full(930, 0.0015), np.full(70, 0.01)]
+    assert two_level_split(r, 0.002, 0.01) == 0.0015
+    assert two_level_split(np.linspace(0.0015, 0.0025, 100), 0.0005, 0.0025) == 0.0
+
+
+def _bidisperse_bed(grid, steps=400):
+    """60 small (1.5 mm) and 6 large (6 mm) beads dropped into the walled box."""
+    import taichi as ti
+    from kernels import init_taichi
+
+    init_taichi()
+    try:
+        data = {
+            "dem": {"duration": 0.05, "rayleigh_fraction": 0.05, "output_interval": 0.05,
+                    "gravity": [0, 0, -G], "neighbour_grid": grid},
+            **bead_materials(0.5, 0.5, 0.02),
+            "deck": {"material": "steel", "length": L, "width": W, "side_walls": True,
+                     "end_walls": "both"},
+            "particles": [{"generate": "random_box", "count": 6, "material": "bead",
+                           "radius": 0.006, "box_min": [-W / 2, -L / 2, 0.0],
+                           "box_max": [W / 2, L / 2, 0.02], "seed": 4},
+                          {"generate": "random_box", "count": 120, "material": "bead",
+                           "radius": 0.0015, "box_min": [-W / 2, -L / 2, 0.022],
+                           "box_max": [W / 2, L / 2, 0.04], "seed": 5}],
+        }
+        sim = Simulation(parse_scenario(data))
+        sim.advance(steps)
+        return sim.by_id("pos", "vel"), sim.engine.nb.two_level
+    finally:
+        ti.reset()
+
+
+def test_two_level_grid_does_not_change_the_physics():
+    """The same bed with one grid and with two: the lists hold the same pairs in another order,
+    so only the summation order differs: states agree to 1e-9 m and 1e-6 m/s."""
+    (pa, va), two = _bidisperse_bed("auto")
+    (pb, vb), one = _bidisperse_bed("single")
+    assert two and not one
+    assert np.max(np.abs(pa - pb)) < 1e-9
+    assert np.max(np.abs(va - vb)) < 1e-6
 
 
 def test_resort_with_clumps_calls_permute_hooks(taichi):

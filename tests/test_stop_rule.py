@@ -109,3 +109,59 @@ def test_dem_run_stops_by_the_rule_and_resumes_to_the_same_stop(tmp_path):
     ti.reset()
     assert twice["steps"] == once["steps"]
     assert json.loads((tmp_path / "twice" / "run.json").read_text())["stop_reason"] == meta["stop_reason"]
+
+
+def test_rest_rule_needs_two_quiet_frames_and_the_whole_feed():
+    """bed_motion takes the largest speed and spin of a frame; the bed is at rest only when two
+    successive frames lie below 1 mm/s and 0.1 rad/s; a still deck at rest stops the run once
+    everything is fed (REST), not before."""
+    import pandas as pd
+
+    from pipeline.stop_rule import REST, at_rest, bed_motion
+
+    frame = pd.DataFrame({"vx": [3e-4, 0.0], "vy": [4e-4, 0.0], "vz": [0.0, 2e-4],
+                          "wx": [0.0, 0.03], "wy": [0.0, 0.04], "wz": [0.0, 0.0]})
+    assert np.allclose(bed_motion(frame), [5e-4, 0.05])
+    quiet, rolling, moving = [5e-4, 0.05], [5e-4, 0.2], [2e-3, 0.0]
+    assert at_rest(quiet, quiet)
+    assert not at_rest(quiet, moving) and not at_rest(moving, quiet) and not at_rest(quiet, rolling)
+    species, mass, fed, left = _batch()
+    frames = np.arange(0, 2.01, 0.1)
+    assert stop_reason(2.0, StopRule(0.9), "ginseng", species, mass, fed, left, frames, resting=True).reason == REST
+    later = fed.copy()
+    later[0] = 3.0   # a root still to be fed
+    assert stop_reason(2.0, StopRule(0.9), "ginseng", species, mass, later, left, frames, resting=True) is None
+    assert stop_reason(2.0, StopRule(0.9), "ginseng", species, mass, fed, left, frames) is None
+
+
+def test_still_deck_run_stops_at_rest_and_resumes_to_the_same_stop(tmp_path):
+    """The tiny study's charge on a still deck closed at both ends (the spheres would roll off
+    it), allowed 2 s, stops once it is at rest, with its last frame at rest. Interrupted and
+    resumed, it stops at the same step."""
+    import taichi as ti
+    import yaml
+
+    from pipeline import metrics as M
+    from pipeline import study as S
+    from pipeline.motion import DeckMotion
+    from pipeline.stop_rule import REST, REST_SPEED, bed_motion
+    from tiny_study import tiny_config
+
+    cfg = tiny_config(duration=2.0, checkpoint_interval=0.1)
+    cfg["deck"]["end_walls"] = "both"
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    still = S.motion_to_dict(DeckMotion.still())
+    once = S.run_dem(tmp_path / "once", str(path), "x", 3, still, progress=False)
+    ti.reset()
+    meta = json.loads((tmp_path / "once" / "run.json").read_text())
+    assert meta["stop_reason"] == REST and meta["duration"] < 2.0
+    last = M.load_run(tmp_path / "once").frames(t_min=meta["duration"] - 1e-9)
+    assert len(last) and bed_motion(last)[0] < REST_SPEED
+    with pytest.raises(S.RunInterrupted):
+        S.run_dem(tmp_path / "twice", str(path), "x", 3, still, progress=False,
+                  stop_after=0.5 * meta["duration"])
+    ti.reset()
+    twice = S.run_dem(tmp_path / "twice", str(path), "x", 3, still, progress=False)
+    ti.reset()
+    assert twice["steps"] == once["steps"]
