@@ -398,7 +398,38 @@ class Engine:
         return f, t, tr
 
     @ti.func
-    def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(),
+    def _pair_sweep(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
+                    cohesion: ti.template(), periodic: ti.template()):
+        """Every listed pair once, from its lower-indexed sphere a (entry a -> b): its force on
+        a, torques on a and b and rolling terms into ``buf`` (``touch`` = 0 when all are zero,
+        as for most listed pairs, which are apart), its new history into ``hist``."""
+        s = self.state
+        for i in range(n):
+            if s.alive[i]:
+                for k in range(self.nb.off[i], self.nb.off[i + 1]):
+                    j = nbr[k]
+                    if j > i:
+                        hk = hist[k]
+                        fa, ta, tb, qa, qb, h = ti.Vector([0.0] * 3), ti.Vector([0.0] * 3), \
+                            ti.Vector([0.0] * 3), ti.Vector([0.0] * 3), ti.Vector([0.0] * 3), hk
+                        if ti.static(cohesion):  # some material pair is cohesive: JKR for all
+                            fa, ta, tb, qa, qb, h = self._pair_jkr(i, j, dt, hk, periodic)
+                        else:
+                            fa, ta, tb, qa, qb, h = self._pair(i, j, dt, hk, periodic)
+                        if (h != hk).any():
+                            hist[k] = h
+                        touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
+                                 or (qa != 0.0).any() or (qb != 0.0).any())
+                        buf[k].touch = ti.cast(touch, ti.i32)
+                        if touch:
+                            buf[k].fa = fa
+                            buf[k].ta = ta
+                            buf[k].tb = tb
+                            buf[k].qa = qa
+                            buf[k].qb = qb
+
+    @ti.func
+    def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                       cohesion: ti.template(), periodic: ti.template()):
         s = self.state
         g = self.deck
@@ -408,51 +439,31 @@ class Engine:
         centre = self.pose_c[None]
         du = self.pose_du[None]
         w_deck = self.pose_w[None]
+        self._pair_sweep(n, dt, nbr, hist, buf, cohesion, periodic)
         for i in range(n):
             F = ti.Vector([0.0, 0.0, 0.0])
             T = ti.Vector([0.0, 0.0, 0.0])
             Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
             n_roll = 0
             if s.alive[i]:
-                if ti.static(cohesion):  # some material pair is cohesive: the JKR law for all
-                    for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                        j = nbr[k]
-                        a = ti.min(i, j)
-                        b = ti.max(i, j)
-                        hk = hist[k]
-                        fa, ta, tb, qa, qb, h = self._pair_jkr(a, b, dt, hk, periodic)
-                        if (h != hk).any():
-                            hist[k] = h
-                        if i == a:
-                            F += fa
-                            T += ta
+                # gather each pair's results in list order: side a where i is the lower index,
+                # side b (from the mirror entry) otherwise; the same sums as evaluating the pair
+                # from both sides, in the same order
+                for k in range(self.nb.off[i], self.nb.off[i + 1]):
+                    if nbr[k] > i:
+                        if buf[k].touch:
+                            F += buf[k].fa
+                            T += buf[k].ta
+                            qa = buf[k].qa
                             Tr += qa
                             if qa.norm_sqr() > 0.0:
                                 n_roll += 1
-                        else:
-                            F -= fa
-                            T += tb
-                            Tr += qb
-                            if qb.norm_sqr() > 0.0:
-                                n_roll += 1
-                else:  # no cohesion anywhere: the Hertz-Mindlin loop alone
-                    for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                        j = nbr[k]
-                        a = ti.min(i, j)
-                        b = ti.max(i, j)
-                        hk = hist[k]
-                        fa, ta, tb, qa, qb, h = self._pair(a, b, dt, hk, periodic)
-                        if (h != hk).any():  # most listed pairs are apart with zero history
-                            hist[k] = h
-                        if i == a:
-                            F += fa
-                            T += ta
-                            Tr += qa
-                            if qa.norm_sqr() > 0.0:
-                                n_roll += 1
-                        else:
-                            F -= fa
-                            T += tb
+                    else:
+                        m = buf[k].mirror
+                        if buf[m].touch:
+                            F -= buf[m].fa
+                            T += buf[m].tb
+                            qb = buf[m].qb
                             Tr += qb
                             if qb.norm_sqr() > 0.0:
                                 n_roll += 1
@@ -571,10 +582,10 @@ class Engine:
                     s.alive[i] = 0
 
     @ti.func
-    def _one_step(self, n, dt, nbr: ti.template(), hist: ti.template(),
+    def _one_step(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                   integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
                   clumps: ti.template(), periodic: ti.template()):
-        self._contact_loop(n, dt, nbr, hist, cohesion, periodic)
+        self._contact_loop(n, dt, nbr, hist, buf, cohesion, periodic)
         if ti.static(integrate):
             # the order of the integration contract: (c) bonds, (d)+(e) spheres, then clumps
             # body_steps is read at compile time; it is set once, before the first step that
@@ -588,16 +599,16 @@ class Engine:
 
     @ti.kernel
     def _step(self, n: ti.i32, dt: ti.f64, row: ti.i32, nbr: ti.template(),
-              hist: ti.template(), integrate: ti.template(), cohesion: ti.template(),
+              hist: ti.template(), buf: ti.template(), integrate: ti.template(), cohesion: ti.template(),
               bonds: ti.template(), clumps: ti.template(), periodic: ti.template()) -> ti.f64:
         """One step with the deck pose of row ``row`` of the pose table (parallel loops)."""
         self._pose_row(row)  # serial part, once per step
-        self._one_step(n, dt, nbr, hist, integrate, cohesion, bonds, clumps, periodic)
+        self._one_step(n, dt, nbr, hist, buf, integrate, cohesion, bonds, clumps, periodic)
         return self.nb.max_disp2[None]
 
     @ti.kernel
     def _steps(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32, disp_limit: ti.f64,
-               nbr: ti.template(), hist: ti.template(), cohesion: ti.template(),
+               nbr: ti.template(), hist: ti.template(), buf: ti.template(), cohesion: ti.template(),
                bonds: ti.template(), clumps: ti.template(), periodic: ti.template()) -> ti.i32:
         """Up to ``count`` steps in one launch, on one thread, poses from rows row0, row0 + 1, ...
         Stops after the step whose largest displacement since the list build reaches the Verlet
@@ -610,7 +621,7 @@ class Engine:
         ti.loop_config(serialize=True)
         for k in range(count):
             self._pose_row(row0 + k)
-            self._one_step(n, dt, nbr, hist, True, cohesion, bonds, clumps, periodic)
+            self._one_step(n, dt, nbr, hist, buf, True, cohesion, bonds, clumps, periodic)
             done = k + 1
             if 2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit:
                 break
@@ -826,7 +837,7 @@ class Engine:
                 ahead = np.flatnonzero(travel[row:] >= half_skin)
                 count = int(ahead[0]) if len(ahead) else len(block) - row
                 done = self._steps(n, dt, row, count, disp_limit, self.nb.nbr, self.nb.hist,
-                                   *flags)
+                                   self.nb.buf, *flags)
                 self._disp2 = self.nb.max_disp2[None]
                 for hook in self.step_hooks:
                     hook(self, t + (row + done - 1) * dt, dt)
@@ -843,7 +854,7 @@ class Engine:
         n = self.state.n
         bodies = self.body_steps
         t0 = self._tic()
-        d2 = self._step(n, dt, row, self.nb.nbr, self.nb.hist, fused, *flags)
+        d2 = self._step(n, dt, row, self.nb.nbr, self.nb.hist, self.nb.buf, fused, *flags)
         self._toc("contacts", t0)
         if not fused:
             t0 = self._tic()

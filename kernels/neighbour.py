@@ -8,6 +8,8 @@ Built every few steps (when some sphere has moved more than half the skin since 
 2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured);
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: the contact
    loop gathers each pair from both sides, no float atomics), prefix-sum them into CSR offsets;
+   each entry i -> j with j < i gets its mirror, the entry j -> i: the step evaluates a pair
+   once, from its lower-indexed sphere, which also keeps the pair's tangential history;
    if the total exceeds the capacity an overflow flag is set and nothing is written: the host
    grows the storage and rebuilds (never a silent truncation);
 4. fill the list, carrying the tangential history of pairs that were already listed.
@@ -281,6 +283,12 @@ class Neighbours:
         self.pair_capacity = pair_capacity
         self.nbr = ti.field(ti.i32, shape=pair_capacity)
         self.hist = ti.Vector.field(3, ti.f64, shape=pair_capacity)
+        # per entry: its mirror (the entry of the pair in the other sphere's list) and, for the
+        # entry of the lower-indexed sphere, the pair's results of this step (kernels.engine)
+        vec3 = ti.types.vector(3, ti.f64)
+        self.buf = ti.Struct.field({"fa": vec3, "ta": vec3, "tb": vec3, "qa": vec3, "qb": vec3,
+                                    "touch": ti.i32, "mirror": ti.i32}, shape=pair_capacity,
+                                   layout=ti.Layout.SOA)
         self.old_nbr = ti.field(ti.i32, shape=pair_capacity)
         self.old_hist = ti.Vector.field(3, ti.f64, shape=pair_capacity)
         self.n_pairs = 0
@@ -338,11 +346,12 @@ class Neighbours:
                 if ti.static(write):
                     k = self.off[i] + cnt
                     nbr[k] = j
+                    # the history is kept in the lower-indexed sphere's entry (kernels.engine)
                     h = ti.Vector([0.0, 0.0, 0.0])
-                    oi = self.perm[i]
-                    oj = self.perm[j]
-                    for q in range(self.old_off[oi], self.old_off[oi + 1]):
-                        if old_nbr[q] == oj:
+                    oa = ti.min(self.perm[i], self.perm[j])
+                    ob = ti.max(self.perm[i], self.perm[j])
+                    for q in range(self.old_off[oa], self.old_off[oa + 1]):
+                        if old_nbr[q] == ob:
                             h = old_hist[q]
                     hist[k] = h
                 cnt += 1
@@ -414,6 +423,20 @@ class Neighbours:
             self.x_ref[i] = self.state.pos[i]
         self.max_disp2[None] = 0.0
 
+    @ti.kernel
+    def _mirror(self, n: ti.i32, nbr: ti.template(), buf: ti.template()):
+        """buf[k].mirror: for entry k (i -> j) with j < i, the entry j -> i (the list holds
+        every pair from both sides)."""
+        for i in range(n):
+            for k in range(self.off[i], self.off[i + 1]):
+                j = nbr[k]
+                m = -1
+                if j < i:
+                    for q in range(self.off[j], self.off[j + 1]):
+                        if nbr[q] == i:
+                            m = q
+                buf[k].mirror = m
+
     # ------------------------------------------------------------------- host
     def fields(self):
         """(nbr, hist, old_nbr, old_hist): the current list fields, passed to kernels."""
@@ -440,9 +463,15 @@ class Neighbours:
         if total > self.pair_capacity:
             return False, total
         self._fill(n, *self.fields(), self.periodic, self.two_level)
+        self.index_mirrors()
         self.n_pairs = total
         self.builds += 1
         return True, total
+
+    def index_mirrors(self):
+        """Find every entry's mirror (after a build, or after the list was put back from a
+        checkpoint)."""
+        self._mirror(self.state.n, self.nbr, self.buf)
 
     def needs_rebuild(self):
         """True when some sphere moved more than half the skin since the last build."""

@@ -160,6 +160,7 @@ def restore_engine(sim, data) -> None:
         eng._deck_ref = None if np.isnan(ref).any() else np.asarray(ref, float).copy()
     eng.state.n = n
     eng.nb.n_pairs, eng.nb.builds, eng.nb.grows = n_pairs, builds, grows
+    eng.nb.index_mirrors()
     eng._need_build = bool(need)
     eng.steps = steps
     eng._disp2 = float(data["host_f"][0])

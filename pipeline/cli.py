@@ -219,7 +219,8 @@ def cmd_converge(args) -> int:
         raise ConfigError("--fractions", f"must be comma-separated numbers, got {args.fractions!r}") from None
     folder = _out_folder(args, Path(args.study).stem + "_converge")
     res = run_convergence(args.study, folder, fractions, runs=args.runs, seeds=args.seeds, resume=args.resume,
-                          threads=args.threads, workers=args.workers, figures=False)
+                          threads=args.threads, workers=args.workers, figures=False,
+                          min_steps_per_contact=args.min_steps_per_contact)
     print(f"adopted {100 * res['adopted']:g} % of the Rayleigh step; table {folder / 'convergence.md'}")
     return 0
 
@@ -442,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", help="comma-separated runs (default: the study's runs:)")
     p.add_argument("--seeds", help="comma-separated feed seeds (default: the study's seeds:)")
     p.add_argument("--out", help="output folder (default out/<study name>_converge)")
+    p.add_argument("--min-steps-per-contact", type=float, default=None,
+                   help="run the fractions whose step the study's guard (dem.min_steps_per_contact) "
+                   "refuses with the guard lowered to this (default: leave them out, with a note)")
     p.add_argument("--resume", action="store_true", help="keep finished runs")
     p.add_argument("--threads", type=int, help="Taichi CPU threads per run")
     p.add_argument("--workers", type=int, help="local parallel runs (default: CPU count)")

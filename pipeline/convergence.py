@@ -26,8 +26,9 @@ MEASURES = ("product_recovery [-]", "T50 [s]", "fines_removal [-]", "fines_passa
             "transport_speed [m/s]")
 
 
-def fraction_study(study: Path, fraction: float, out: Path) -> Path:
-    """A copy of ``study`` in ``out`` whose DEM step is ``fraction`` of the Rayleigh step."""
+def fraction_study(study: Path, fraction: float, out: Path, min_steps_per_contact: float | None = None) -> Path:
+    """A copy of ``study`` in ``out`` whose DEM step is ``fraction`` of the Rayleigh step (and, if
+    given, whose guard ``dem.min_steps_per_contact`` is lowered to ``min_steps_per_contact``)."""
     import yaml
 
     from pipeline import output
@@ -39,6 +40,8 @@ def fraction_study(study: Path, fraction: float, out: Path) -> Path:
     dem = dict(config.get("dem") or {})
     dem.pop("time_step", None)
     dem["rayleigh_fraction"] = float(fraction)
+    if min_steps_per_contact is not None:
+        dem["min_steps_per_contact"] = float(min_steps_per_contact)
     config = resolve_study_files(dict(config, dem=dem), study.parent)
     path = out / study.name
     output.write_text(path, f"# {study} at {100 * fraction:g} % of the Rayleigh step\n"
@@ -96,9 +99,15 @@ def adopted_fraction(table: pd.DataFrame, fractions) -> float:
 
 
 def run_convergence(study, out, fractions, runs: str | None = None, seeds: str | None = None,
-                    log=print, **run_options) -> dict:
+                    log=print, min_steps_per_contact: float | None = None, **run_options) -> dict:
     """Run the study's ``runs`` and ``seeds`` at every fraction (each a full study output folder)
-    and write ``convergence.csv``/``.md``. Returns ``{"table", "adopted", "tables"}``."""
+    and write ``convergence.csv``/``.md``. Returns ``{"table", "adopted", "tables", "notes"}``.
+
+    A fraction whose step the study's resolution guard (``dem.min_steps_per_contact``, default
+    10 steps per Hertz contact) refuses is left out with a note, or, with
+    ``min_steps_per_contact``, run with the guard lowered to it for that fraction only: the
+    study's other fractions keep their own guard (and a resumed convergence its finished runs).
+    A fraction with a lowered guard can be adopted only as evidence for lowering the guard."""
     from pipeline import output
     from pipeline.report import markdown_table_sig
     from pipeline.study import run_study
@@ -108,11 +117,29 @@ def run_convergence(study, out, fractions, runs: str | None = None, seeds: str |
     if len(fractions) < 2:
         raise ConfigError("--fractions", "give at least two fractions (the smallest is the reference)")
     tables = {}
+    notes = []
     for f in fractions:
         folder = out / f"rayleigh_{f:g}"
         log(f"convergence: {100 * f:g} % of the Rayleigh step -> {folder}")
-        res = run_study(fraction_study(study, f, folder), folder, runs=runs, seeds=seeds, log=log, **run_options)
+        try:
+            res = run_study(fraction_study(study, f, folder), folder, runs=runs, seeds=seeds, log=log, **run_options)
+        except ConfigError as err:
+            if "unstable time step" not in err.reason:
+                raise
+            if min_steps_per_contact is None:   # the study's own guard refuses this step
+                notes.append(f"{100 * f:g} %: refused by the study's resolution guard ({err.reason})")
+                log(f"convergence: {notes[-1]}")
+                continue
+            notes.append(f"{100 * f:g} %: run with dem.min_steps_per_contact lowered to "
+                         f"{min_steps_per_contact:g} (the study's guard refuses it: {err.reason})")
+            log(f"convergence: {notes[-1]}")
+            res = run_study(fraction_study(study, f, folder, min_steps_per_contact), folder, runs=runs,
+                            seeds=seeds, log=log, **run_options)
         tables[f] = res["table"]
+    if min(fractions) not in tables or len(tables) < 2:
+        raise ConfigError("--fractions", "the reference (smallest) fraction and at least one other must "
+                          "run: " + "; ".join(notes))
+    fractions = sorted(tables)
     table = convergence_table(tables)
     adopted = adopted_fraction(table, fractions)
     text = (f"# Time-step convergence of {study.name}\n\nReference: {100 * fractions[0]:g} % of the Rayleigh "
@@ -120,8 +147,9 @@ def run_convergence(study, out, fractions, runs: str | None = None, seeds: str |
             f"interval, Holm-adjusted p over the table; resolved where p (Holm) < {RESOLVED_P:g}.\n\n"
             + (markdown_table_sig(table) if not table.empty else "(no pairs)\n")
             + f"\nAdopted: {100 * adopted:g} % of the Rayleigh step (the largest fraction with no resolved "
-              "difference from the reference, nor any smaller one).\n")
+              "difference from the reference, nor any smaller one).\n"
+            + "".join(f"\n- {n}" for n in notes) + ("\n" if notes else ""))
     output.write_csv(out / "convergence.csv", table)
     output.write_text(out / "convergence.md", text)
     log(f"convergence: adopted {100 * adopted:g} % of the Rayleigh step ({out / 'convergence.md'})")
-    return {"table": table, "adopted": adopted, "tables": tables}
+    return {"table": table, "adopted": adopted, "tables": tables, "notes": notes}

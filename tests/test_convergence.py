@@ -46,3 +46,33 @@ def test_fraction_study_sets_the_rayleigh_fraction(tmp_path):
     assert spec.dem["rayleigh_fraction"] == 0.2 and "time_step" not in spec.dem
     with pytest.raises(ConfigError, match="--fractions"):
         fraction_study(path, 1.5, tmp_path / "g")
+
+
+def test_a_step_the_guard_refuses_is_left_out_or_run_with_the_guard_lowered(tmp_path, monkeypatch):
+    """Fractions whose step breaks dem.min_steps_per_contact: without the option they are left
+    out with a note; with it, only their copies get the lowered guard."""
+    from pipeline import study as S
+    from pipeline.config import ConfigError, load_yaml
+    from pipeline.convergence import run_convergence
+
+    base = {"x": [0.10, 0.30, 0.20], "coupled": [0.60, 0.75, 0.70]}
+    seen = {}
+
+    def fake_run_study(path, folder, **_):
+        dem = load_yaml(path)["dem"]
+        f = dem["rayleigh_fraction"]
+        seen[f] = dem.get("min_steps_per_contact")
+        if f > 0.15 and seen[f] is None:
+            raise ConfigError("dem.rayleigh_fraction", "unstable time step: 9.3 steps per Hertz contact")
+        return {"table": _table(base, 0.001 * f)}
+
+    monkeypatch.setattr(S, "run_study", fake_run_study)
+    path = write_tiny(tmp_path)
+    res = run_convergence(path, tmp_path / "a", [0.05, 0.1, 0.2], log=lambda *_: None)
+    assert list(res["tables"]) == [0.05, 0.1] and "20 %: refused" in res["notes"][0]
+    assert "refused" in (tmp_path / "a" / "convergence.md").read_text()
+    res = run_convergence(path, tmp_path / "b", [0.05, 0.1, 0.2], log=lambda *_: None, min_steps_per_contact=5)
+    assert list(res["tables"]) == [0.05, 0.1, 0.2] and "lowered to 5" in res["notes"][0]
+    assert seen == {0.05: None, 0.1: None, 0.2: 5.0}
+    with pytest.raises(ConfigError, match="--fractions"):
+        run_convergence(path, tmp_path / "c", [0.2, 0.3], log=lambda *_: None)
