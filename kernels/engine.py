@@ -410,12 +410,9 @@ class Engine:
                     j = nbr[k]
                     if j > i:
                         hk = hist[k]
-                        fa, ta, tb, qa, qb, h = ti.Vector([0.0] * 3), ti.Vector([0.0] * 3), \
-                            ti.Vector([0.0] * 3), ti.Vector([0.0] * 3), ti.Vector([0.0] * 3), hk
-                        if ti.static(cohesion):  # some material pair is cohesive: JKR for all
-                            fa, ta, tb, qa, qb, h = self._pair_jkr(i, j, dt, hk, periodic)
-                        else:
-                            fa, ta, tb, qa, qb, h = self._pair(i, j, dt, hk, periodic)
+                        # some material pair is cohesive: the JKR law for all (a compile-time choice)
+                        pair = ti.static(self._pair_jkr if cohesion else self._pair)
+                        fa, ta, tb, qa, qb, h = pair(i, j, dt, hk, periodic)
                         if (h != hk).any():
                             hist[k] = h
                         touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()

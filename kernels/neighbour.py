@@ -109,7 +109,9 @@ class CellGrid:
         if n_cells > 50_000_000:
             raise ValueError(f"domain: {n_cells} grid cells, the domain is too large for "
                              f"cells of {cell_size:.3g} m")
-        self.n_buckets = n_cells * (2 if layout == LARGE_SMALL else 1)
+        per_cell = 2 if layout == LARGE_SMALL else 1
+        self.n_buckets = n_cells * per_cell                  # storage
+        self.n_used = int(np.prod(dims)) * per_cell          # buckets of this box; the next: spheres not held
         self.lo = ti.Vector.field(3, ti.f64, shape=())
         self.inv_h = ti.Vector.field(3, ti.f64, shape=())
         self.dims = ti.Vector.field(3, ti.i32, shape=())
@@ -147,15 +149,19 @@ class CellGrid:
             out = self.flat(cc)
         return out
 
+    def bin(self, n, small_radius, periodic):
+        """Counting sort of the live spheres into buckets (`_bin`)."""
+        self._bin(n, self.n_used, small_radius, periodic)
+
     @ti.kernel
-    def bin(self, n: ti.i32, small_radius: ti.f64, periodic: ti.template()):
-        """Counting sort of the live spheres into buckets: integer atomic counts, a serial
-        prefix sum and a serial fill, so a bucket lists its spheres in index order."""
+    def _bin(self, n: ti.i32, n_used: ti.i32, small_radius: ti.f64, periodic: ti.template()):
+        """Integer atomic counts, a serial prefix sum and a serial fill over the n_used buckets
+        of the box (not the whole storage), so a bucket lists its spheres in index order."""
         s = self.state
-        for b in self.count:
+        for b in range(n_used + 1):
             self.count[b] = 0
         for i in range(n):
-            b = self.n_buckets
+            b = n_used
             if s.alive[i]:
                 c = self.flat(self.cell_of(s.pos[i], periodic))
                 small = s.radius[i] <= small_radius
@@ -169,7 +175,7 @@ class CellGrid:
             self.bucket[i] = b
             ti.atomic_add(self.count[b], 1)
         ti.loop_config(serialize=True)
-        for b in range(self.n_buckets + 2):
+        for b in range(n_used + 2):
             if b == 0:
                 self.start[0] = 0
             else:
