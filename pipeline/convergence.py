@@ -118,6 +118,7 @@ def run_convergence(study, out, fractions, runs: str | None = None, seeds: str |
         raise ConfigError("--fractions", "give at least two fractions (the smallest is the reference)")
     tables = {}
     notes = []
+    lowered = []   # fractions run with the study's guard lowered
     for f in fractions:
         folder = out / f"rayleigh_{f:g}"
         log(f"convergence: {100 * f:g} % of the Rayleigh step -> {folder}")
@@ -135,19 +136,26 @@ def run_convergence(study, out, fractions, runs: str | None = None, seeds: str |
             log(f"convergence: {notes[-1]}")
             res = run_study(fraction_study(study, f, folder, min_steps_per_contact), folder, runs=runs,
                             seeds=seeds, log=log, **run_options)
+            lowered.append(f)
         tables[f] = res["table"]
     if min(fractions) not in tables or len(tables) < 2:
         raise ConfigError("--fractions", "the reference (smallest) fraction and at least one other must "
                           "run: " + "; ".join(notes))
     fractions = sorted(tables)
     table = convergence_table(tables)
-    adopted = adopted_fraction(table, fractions)
+    # a step the study's own guard refuses is evidence, not a choice: adopted only within the guard
+    adopted = adopted_fraction(table, [f for f in fractions if f not in lowered])
+    beyond = adopted_fraction(table, fractions)
+    if beyond > adopted:
+        notes.append(f"no resolved difference up to {100 * beyond:g} % with the guard lowered: evidence "
+                     "for lowering dem.min_steps_per_contact, if the differences' sizes allow it")
     text = (f"# Time-step convergence of {study.name}\n\nReference: {100 * fractions[0]:g} % of the Rayleigh "
             f"step. Pairs: the same run and seed at each fraction (the same initial charge). Paired t, 95 % "
             f"interval, Holm-adjusted p over the table; resolved where p (Holm) < {RESOLVED_P:g}.\n\n"
             + (markdown_table_sig(table) if not table.empty else "(no pairs)\n")
-            + f"\nAdopted: {100 * adopted:g} % of the Rayleigh step (the largest fraction with no resolved "
-              "difference from the reference, nor any smaller one).\n"
+            + f"\nAdopted: {100 * adopted:g} % of the Rayleigh step (the largest fraction within the study's "
+              "resolution guard with no resolved difference from the reference, nor any smaller one). Not "
+              "resolved is not the same as equal: read the differences and their intervals.\n"
             + "".join(f"\n- {n}" for n in notes) + ("\n" if notes else ""))
     output.write_csv(out / "convergence.csv", table)
     output.write_text(out / "convergence.md", text)

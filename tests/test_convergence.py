@@ -64,7 +64,9 @@ def test_a_step_the_guard_refuses_is_left_out_or_run_with_the_guard_lowered(tmp_
         seen[f] = dem.get("min_steps_per_contact")
         if f > 0.15 and seen[f] is None:
             raise ConfigError("dem.rayleigh_fraction", "unstable time step: 9.3 steps per Hertz contact")
-        return {"table": _table(base, 0.001 * f)}
+        table = _table(base)
+        table["product_recovery [-]"] += np.random.default_rng(int(100 * f)).normal(0.0, 0.01, len(table))
+        return {"table": table}   # scatter only: no fraction differs
 
     monkeypatch.setattr(S, "run_study", fake_run_study)
     path = write_tiny(tmp_path)
@@ -74,5 +76,6 @@ def test_a_step_the_guard_refuses_is_left_out_or_run_with_the_guard_lowered(tmp_
     res = run_convergence(path, tmp_path / "b", [0.05, 0.1, 0.2], log=lambda *_: None, min_steps_per_contact=5)
     assert list(res["tables"]) == [0.05, 0.1, 0.2] and "lowered to 5" in res["notes"][0]
     assert seen == {0.05: None, 0.1: None, 0.2: 5.0}
+    assert res["adopted"] == 0.1 and "up to 20 % with the guard lowered" in res["notes"][1]
     with pytest.raises(ConfigError, match="--fractions"):
         run_convergence(path, tmp_path / "c", [0.2, 0.3], log=lambda *_: None)
