@@ -130,7 +130,7 @@ def period_steps(dt):
     return int(round(1.0 / (FREQ * dt)))
 
 
-def _settled_state(n, settle_s, bed="standard"):
+def _settled_state(n, settle_s, bed="standard", arch="cpu"):
     """Settle the bed with 2 threads for a whole number of periods (at least settle_s); return
     the scenario, (pos, vel, omega) by id and the time."""
     import taichi as ti
@@ -139,7 +139,7 @@ def _settled_state(n, settle_s, bed="standard"):
     from pipeline.dem import Simulation
 
     sc = bed_scenario(n, bed)[0]
-    init_taichi(threads=2)
+    init_taichi(arch=arch, threads=2)
     try:
         sim = Simulation(sc)
         per = period_steps(sim.dt)
@@ -151,15 +151,15 @@ def _settled_state(n, settle_s, bed="standard"):
     return sc, state, t
 
 
-def time_taichi(sc, state, t0, threads, steps, phase_steps=50, grid="auto"):
+def time_taichi(sc, state, t0, threads, steps, phase_steps=50, grid="auto", arch="cpu"):
     """Rates of one case: dict with compile_s, rate (particle-steps/s), phase shares; ``grid``
-    is the scenario's dem.neighbour_grid (auto or single)."""
+    is the scenario's dem.neighbour_grid (auto or single), ``arch`` the Taichi backend."""
     import taichi as ti
 
     from kernels import init_taichi
     from pipeline.dem import Simulation
 
-    init_taichi(threads=threads)
+    init_taichi(arch=arch, threads=threads)
     try:
         sim = Simulation(dataclasses.replace(sc, dem=dataclasses.replace(sc.dem, neighbour_grid=grid)))
         pos, vel, om = state
@@ -190,7 +190,7 @@ def time_taichi(sc, state, t0, threads, steps, phase_steps=50, grid="auto"):
         out_s = time.perf_counter() - o0
         phases = {k: v / phase_steps for k, v in eng.timers.items()}
         phases["host"] = ph_wall / phase_steps - sum(phases.values())
-        return {"n": n, "threads": threads, "grid": grid, "two_level": eng.nb.two_level,
+        return {"n": n, "arch": arch, "threads": threads, "grid": grid, "two_level": eng.nb.two_level,
                 "compile_s": compile_s,
                 "rate": n * steps / wall, "step_ms": 1e3 * wall / steps,
                 "phase_ms": {k: 1e3 * v for k, v in phases.items()},
@@ -405,21 +405,26 @@ def run_bench(args):
               + ")")
     from pipeline.dem import choose_time_step
 
+    arch = getattr(args, "arch", "cpu")
+    threads = args.threads if arch == "cpu" else [None]   # a GPU: one case per size
+    if arch != "cpu":
+        print(f"backend {arch}: threads do not apply; LIGGGHTS runs on the CPU")
     for n in args.sizes:
-        sc, state, t0 = _settled_state(n, settle, args.bed)
+        sc, state, t0 = _settled_state(n, settle, args.bed, arch)
         dt = choose_time_step(sc, []).dt
         steps = args.steps or period_steps(dt)
         W, L, radii = sc.deck.width, sc.deck.length, sc.particles.radius
-        for th in args.threads:
+        for th in threads:
             # best of --repeat runs of each code, alternating (the machine is shared: the
             # least disturbed run is the closest to the code's own speed)
             tries = {g: [] for g in grids}
             lig_tries = []
             for _ in range(max(1, args.repeat)):
                 for g in grids:
-                    tries[g].append(time_taichi(sc, state, t0, th, steps, phase_steps=steps, grid=g))
+                    tries[g].append(time_taichi(sc, state, t0, th, steps, phase_steps=steps, grid=g,
+                                                arch=arch))
                 if use_lig:
-                    lr = time_liggghts(state, radii, W, L, th, steps, dt)
+                    lr = time_liggghts(state, radii, W, L, th or 2, steps, dt)
                     if lr is not None:
                         lig_tries.append(lr)
             lr = None
@@ -447,7 +452,8 @@ def _bench_line(bed, n, threads, r, lr):
     """One printed row: rate, compile time, per-phase split, LIGGGHTS and the ratio."""
     ph = r["phase_ms"]
     grid = f" grid={'two' if r['two_level'] else 'one'}" if bed == "bidisperse" else ""
-    line = (f"N={n:6d} threads={threads}{grid}: {r['rate'] / 1e6:6.2f} M particle-steps/s "
+    where = f"threads={threads}" if r["arch"] == "cpu" else f"arch={r['arch']}"
+    line = (f"N={n:6d} {where}{grid}: {r['rate'] / 1e6:6.2f} M particle-steps/s "
             f"({r['step_ms']:.2f} ms/step), compile+first step {r['compile_s']:.1f} s; "
             f"per step [ms]: " + ", ".join(f"{k} {v:.3f}" for k, v in ph.items())
             + f"; snapshot {r['output_ms_per_snapshot']:.1f} ms, {r['list_builds']} list builds")

@@ -410,6 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "study's root clumps and CCF, timed with both launch paths")
     p.add_argument("--study", help="--bed quick: the study whose coupled run gives the bed "
                    "(default studies/tlivs_quick.yaml)")
+    p.add_argument("--arch", default="cpu", choices=["cpu", "gpu", "cuda", "vulkan"],
+                   help="Taichi backend of the standard and bidisperse beds (default cpu; on a GPU "
+                   "one case per size, --threads ignored)")
     p.add_argument("--no-liggghts", action="store_true", help="skip LIGGGHTS even if installed")
     p.add_argument("--repeat", type=int, default=1, help="best of N alternating runs per case")
     p.add_argument("--json", help="also write the table as JSON to this file")

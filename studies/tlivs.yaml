@@ -147,11 +147,12 @@ spring_design:                        # GB/T 23935-2009 style cylindrical helica
 #  * each run lasts until 90 % of the ginseng has left the top deck (dem.until), at most 120 s.
 #  * x, ry, rz: stage 1 leaves them still; ry and rz what-ifs would break the periodicity and are
 #    refused on a periodic strip, x may be imposed (imposed: matched gives x, y, z and rx twins).
-#  * cost (measured engine rates, docs/benchmarks.md): ~35 000 spheres for the ~50 s that the
-#    material needs at 0.04 m/s over 1.9 m, at 1e-5 s, is ~1.8e11 sphere-steps per run: ~12 h per
-#    run at ~4e6 sphere-steps/s on one thread. Not yet a 2-hour study: it needs the longer step
-#    that `screenlab converge` can justify and a faster engine for bidisperse beds; checkpoints
-#    every 0.5 s and `--resume` make it a job that can be stopped and continued.
+#  * cost (measured, docs/benchmarks.md): the landed charge, 35 000 spheres, steps in ~19 ms on
+#    one thread (1.8e6 sphere-steps/s); the ~50 s the material needs at 0.04 m/s over 1.9 m are
+#    5e6 steps of 1e-5 s: ~26 h per run while the CCF is on the deck. Not yet a 2-hour study: the
+#    time-step study supports 1.2e-5 s at most (README, "Time step"); the rest needs a GPU or a
+#    lighter bed (docs/studies/tlivs.md). Checkpoints every 0.5 s and `--resume` make it a job
+#    that can be stopped and continued.
 dem:
   duration: 120.0                 # s, the longest a run may last
   until: {product_fraction: 0.9}  # stop once 90 % of the ginseng has left the top deck
