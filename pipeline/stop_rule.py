@@ -5,8 +5,9 @@ longer than the time a charge takes to land. A run therefore lasts until a state
 product has left the top deck, or the deck is empty, or (continuous feed) the outflow has
 matched the inflow for a while and a measuring window has followed; ``dem.duration`` is the
 longest it may last. The rule is evaluated on the host at every output frame, from each
-particle's feed time and the time it left the top deck; it keeps no state of its own, so a
-resumed run stops exactly where the uninterrupted one does.
+particle's feed time and the time it left the top deck (and, for the rest rule below, the
+bed's largest speeds at the last two frames, which the run's checkpoint keeps), so a resumed
+run stops exactly where the uninterrupted one does.
 
 Study keys (``dem.until``; all optional, a rule applies when its keys are given)::
 
