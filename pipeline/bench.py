@@ -303,8 +303,8 @@ def _stl_box(W, L, H):
 def liggghts_input(state, radii, W, L, dt, steps):
     """Data file, input script and STL of the bed, in the deck's (plate) frame, from the settled
     Taichi state (positions, velocities, spins), so both codes time the same state. The skin is
-    Taichi's (0.2 x the largest radius); a bed of several sizes uses LIGGGHTS' size-aware
-    ``neighbor ... multi`` binning."""
+    Taichi's (0.2 x the largest radius). Binning is ``neighbor ... bin`` for every bed: LIGGGHTS
+    3.8 refuses its size-aware ``multi`` style together with mesh walls."""
     from kernels.deck import inclined_rot
 
     a = math.radians(INCL_DEG)
@@ -320,7 +320,6 @@ def liggghts_input(state, radii, W, L, dt, steps):
             f"-0.01 {max(hi[2], H):.6g} zlo zhi", "", "Atoms", ""]
     data += [f"{k + 1} 1 {2 * r:.6g} 1100 {p[0]:.12g} {p[1]:.12g} {p[2]:.12g}"
              for k, (p, r) in enumerate(zip(pos, radii))]
-    style = "multi" if np.ptp(radii) > 0 else "bin"
     data += ["", "Velocities", ""]
     data += [f"{k + 1} {v[0]:.12g} {v[1]:.12g} {v[2]:.12g} {w[0]:.12g} {w[1]:.12g} {w[2]:.12g}"
              for k, (v, w) in enumerate(zip(vel, om))]
@@ -332,7 +331,7 @@ newton off
 communicate single vel yes
 units si
 read_data bed.data
-neighbor {0.2 * np.max(radii):.6g} {style}
+neighbor {0.2 * np.max(radii):.6g} bin
 neigh_modify delay 0
 hard_particles yes
 fix m1 all property/global youngsModulus peratomtype 5e6 2e11
