@@ -1,4 +1,4 @@
-"""Checkpoints of a running DEM: every Taichi field of the engine, contact history included.
+"""Checkpoints of a running DEM: the live rows of the engine's fields, contact history included.
 
 A checkpoint is one compressed ``.npz`` file written atomically (temporary file, flushed to
 disk, then ``os.replace``); the checkpoint it replaces is kept as ``<name>.prev.npz`` (`previous`). On
@@ -6,10 +6,11 @@ resuming, `load_latest` takes the newest readable one: a damaged newest file (a 
 write, a full disk) is named, removed and passed over for the previous one; when neither can
 be read, the run starts afresh (there is nothing to resume) and says so. Temporary files left by a
 process killed while writing (``.checkpoint.npz.*.tmp``) are removed. It holds the whole engine state, not only positions and velocities: the sphere fields, the
-tangential and rolling contact history of every listed pair (``nb.hist`` and the previous list
-kept for the history transfer), the wall-contact history, the Verlet list itself (order of the
-neighbours = order of the force sums), its reference positions and the host counters (list
-builds, steps, the displacement since the last build). Restoring it into a `Simulation` built
+tangential and rolling contact history of every listed pair (``nb.hist``), the wall-contact
+history, the Verlet list itself (order of the neighbours = order of the force sums), its
+reference positions and the host counters (list builds, steps, the displacement since the last
+build); each field only for the spheres and list entries in use. What a list build rewrites
+before reading (the cell grids, the permutation, the previous list) is not kept. Restoring it into a `Simulation` built
 from the same scenario continues the run bit for bit: the resumed run performs exactly the
 floating-point operations the uninterrupted one would have (tests/test_resume.py).
 
@@ -50,9 +51,14 @@ class CheckpointDamaged(ValueError):
 def engine_state(sim) -> dict:
     """All arrays of ``sim`` (a `pipeline.dem.Simulation`) needed to continue it exactly."""
     eng = sim.engine
-    out = {f"state.{k}": getattr(eng.state, k).to_numpy() for k in _STATE}
-    out.update({f"nb.{k}": getattr(eng.nb, k).to_numpy() for k in _NB})
-    out.update({f"engine.{k}": getattr(eng, k).to_numpy() for k in _ENGINE if hasattr(eng, k)})
+    n, n_pairs = eng.state.n, eng.nb.n_pairs
+    # live rows only: spheres [0, n), list entries [0, n_pairs); the rest of each field is
+    # never read before it is written again
+    live = {"nbr": n_pairs, "hist": n_pairs, "off": n + 1, "x_ref": n, "max_disp2": None}
+    out = {f"state.{k}": getattr(eng.state, k).to_numpy()[:n] for k in _STATE}
+    out.update({f"nb.{k}": _rows(getattr(eng.nb, k).to_numpy(), live[k]) for k in _NB})
+    out.update({f"engine.{k}": _rows(getattr(eng, k).to_numpy(), n, axis=1 if k == "wall_hist" else 0)
+                for k in _ENGINE if hasattr(eng, k)})
     ref = getattr(eng, "_deck_ref", None)   # deck pose at the last candidate update
     out["deck_ref"] = np.full(6, np.nan) if ref is None else np.asarray(ref, float)
     out["host"] = np.array([eng.state.n, eng.nb.n_pairs, eng.nb.builds, eng.nb.grows, eng.nb.pair_capacity,
@@ -135,7 +141,7 @@ def restore_engine(sim, data) -> None:
                                  "has clumps or fibres")
     for k in _STATE:
         a, f = data[f"state.{k}"], getattr(eng.state, k)
-        if a.shape[:len(f.shape)] != f.shape:
+        if a.shape[0] > f.shape[0] or a.shape[1:len(f.shape)] != f.shape[1:]:
             raise CheckpointMismatch(f"checkpoint of another simulation: sphere field {k} has "
                                      f"shape {a.shape} in the checkpoint, another here")
     host = {k[4:]: v for k, v in data.items() if k.startswith("sim.")}
@@ -149,12 +155,12 @@ def restore_engine(sim, data) -> None:
     if cap != eng.nb.pair_capacity:
         eng.nb._alloc_pairs(cap)
     for k in _STATE:
-        getattr(eng.state, k).from_numpy(data[f"state.{k}"])
+        _put(getattr(eng.state, k), data[f"state.{k}"])
     for k in _NB:
-        getattr(eng.nb, k).from_numpy(data[f"nb.{k}"])
+        _put(getattr(eng.nb, k), data[f"nb.{k}"])
     for k in _ENGINE:
         if hasattr(eng, k):
-            getattr(eng, k).from_numpy(data[f"engine.{k}"])
+            _put(getattr(eng, k), data[f"engine.{k}"], axis=1 if k == "wall_hist" else 0)
     if hasattr(eng, "_deck_ref"):
         ref = data["deck_ref"]
         eng._deck_ref = None if np.isnan(ref).any() else np.asarray(ref, float).copy()
@@ -169,6 +175,24 @@ def restore_engine(sim, data) -> None:
     if not old:
         eng.has_bodies, eng.has_chains = (bool(v) for v in data["engine.flags"])
         sim.restore_host_state(host)
+
+
+def _rows(a: np.ndarray, count, axis=0) -> np.ndarray:
+    """The first ``count`` rows of ``a`` along ``axis`` (all of it for None)."""
+    return a if count is None else np.take(a, np.arange(count), axis=axis)
+
+
+def _put(field, a: np.ndarray, axis=0) -> None:
+    """Write the saved rows ``a`` into the first rows of ``field`` (along ``axis``), zeros after
+    them, as in a field that never held more (checkpoints written whole load as before)."""
+    full = np.zeros_like(field.to_numpy())
+    if a.shape == full.shape:
+        field.from_numpy(a)
+        return
+    index = [slice(None)] * full.ndim
+    index[axis] = slice(0, a.shape[axis])
+    full[tuple(index)] = a
+    field.from_numpy(full)
 
 
 def previous(path: str | Path) -> Path:
