@@ -153,6 +153,19 @@ class CellGrid:
         """Counting sort of the live spheres into buckets (`_bin`)."""
         self._bin(n, self.n_used, small_radius, periodic)
 
+    @ti.func
+    def bucket_range(self, c, large_only):
+        """[first, end) positions in ``spheres`` of cell c's spheres (its large ones only, with
+        LARGE_SMALL buckets and ``large_only``)."""
+        first = self.start[c]
+        end = self.start[c + 1]
+        if ti.static(self.layout == LARGE_SMALL):   # buckets 2c (large) and 2c + 1 (small)
+            first = self.start[2 * c]
+            end = self.start[2 * c + 2]
+            if large_only:
+                end = self.start[2 * c + 1]
+        return first, end
+
     @ti.kernel
     def _bin(self, n: ti.i32, n_used: ti.i32, small_radius: ti.f64, periodic: ti.template()):
         """Integer atomic counts, a serial prefix sum and a serial fill over the n_used buckets
@@ -364,39 +377,36 @@ class Neighbours:
         return cnt
 
     @ti.func
+    def _scan_grid(self, grid: ti.template(), i, large_only, cnt, write: ti.template(),
+                   nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                   old_hist: ti.template(), periodic: ti.template()):
+        """`_consider` every sphere of the 27 cells of ``grid`` around sphere i (their large ones
+        only with ``large_only``); returns the count so far."""
+        c3 = grid.cell_of(self.state.pos[i], periodic)
+        # a dynamic loop over the 27 cells (a static unroll multiplies compile time by 27)
+        for d in range(27):
+            c = grid.neighbour_cell(c3, d, periodic)
+            if c >= 0:
+                first, end = grid.bucket_range(c, large_only)
+                for m in range(first, end):
+                    cnt = self._consider(i, grid.spheres[m], cnt, write, nbr, hist, old_nbr, old_hist,
+                                         periodic)
+        return cnt
+
+    @ti.func
     def _scan_neighbours(self, i, write: ti.template(), nbr: ti.template(), hist: ti.template(),
                          old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template(),
                          two_level: ti.template()):
         """Candidates of sphere i: the 27 coarse cells around it (their large spheres only if i
         is small and the fine grid holds the small ones), then, for a small i, the 27 fine cells."""
-        g = self.grid
-        small = self.state.radius[i] <= self.small_radius_f[None]
-        c3 = g.cell_of(self.state.pos[i], periodic)
-        cnt = 0
-        # dynamic loops over the 27 cells (a static unroll multiplies compile time by 27)
-        for d in range(27):
-            c = g.neighbour_cell(c3, d, periodic)
-            if c >= 0:
-                m0 = g.start[c]
-                m1 = g.start[c + 1]
-                if ti.static(two_level):   # buckets 2c (large) and 2c + 1 (small)
-                    m0 = g.start[2 * c]
-                    m1 = g.start[2 * c + 2]
-                    if small:
-                        m1 = g.start[2 * c + 1]
-                for m in range(m0, m1):
-                    cnt = self._consider(i, g.spheres[m], cnt, write, nbr, hist, old_nbr, old_hist,
-                                         periodic)
+        small = 0
+        if ti.static(two_level):
+            small = ti.cast(self.state.radius[i] <= self.small_radius_f[None], ti.i32)
+        cnt = self._scan_grid(self.grid, i, small, 0, write, nbr, hist, old_nbr, old_hist, periodic)
         if ti.static(two_level):
             if small:
-                f = self.fine
-                f3 = f.cell_of(self.state.pos[i], periodic)
-                for d in range(27):
-                    c = f.neighbour_cell(f3, d, periodic)
-                    if c >= 0:
-                        for m in range(f.start[c], f.start[c + 1]):
-                            cnt = self._consider(i, f.spheres[m], cnt, write, nbr, hist, old_nbr,
-                                                 old_hist, periodic)
+                cnt = self._scan_grid(self.fine, i, 0, cnt, write, nbr, hist, old_nbr, old_hist,
+                                      periodic)
         return cnt
 
     @ti.kernel
