@@ -55,7 +55,7 @@ def effective_moduli(E_i, nu_i, E_j, nu_j):
 
 
 @ti.func
-def hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, E_star, G_star, beta, mu, dt,
+def hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, m_slip, E_star, G_star, beta, mu, dt,
                   clamp_normal):
     """EDEM Hertz-Mindlin (no slip) force on i for one step, with tangential history.
 
@@ -72,6 +72,8 @@ def hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, E_star, G_star, beta, m
     R_star, m_star : f64
         Effective radius [m] and mass [kg]: 1/R* = 1/R_i + 1/R_j, 1/m* = 1/m_i + 1/m_j
         (a wall contact uses R* = R_i, m* = m_i).
+    m_slip : f64
+        Effective mass of the tangential slip [kg], see `slip_damping`.
     E_star, G_star : f64
         Effective moduli [Pa], see `effective_moduli`.
     beta : f64
@@ -100,7 +102,7 @@ def hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, E_star, G_star, beta, m
     Notes
     -----
     Sn = 2E* sqrt(R* delta), St = 8G* sqrt(R* delta); damping -2 sqrt(5/6) beta sqrt(S m*) v
-    in each direction (EDEM). The old history is projected into the current tangent plane, then
+    in each direction (EDEM), the tangential one integrated over the step by `slip_damping`. The old history is projected into the current tangent plane, then
     incremented by v_t dt; when |St h| > mu |Fn| the spring is reset to the Coulomb limit and
     damping is dropped (LIGGGHTS ``tangential history``).
     """
@@ -114,21 +116,54 @@ def hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, E_star, G_star, beta, m
     fn = fn_el - gamma_n * vn
     if clamp_normal:
         fn = ti.max(fn, 0.0)
-    ft, h = tangential(hist, n, vt, s_t, beta, m_star, mu * ti.abs(fn), dt)
+    ft, h = tangential(hist, n, vt, s_t, beta, m_star, m_slip, mu * ti.abs(fn), dt)
     return fn, fn_el, ft, h
 
 
 @ti.func
-def tangential(hist, n, vt, s_t, beta, m_star, ft_limit, dt):
+def slip_damping(gamma, m_slip, dt):
+    """Tangential damping coefficient [N s/m] that the explicit step can carry.
+
+    EDEM's coefficient gamma = 2 sqrt(5/6) |beta| sqrt(S_t m*) is written with the pair's
+    translational mass m*, but the slip at a contact point also turns both spheres: its effective
+    mass is m_slip, 1/m_slip = 1/m_i + 1/m_j + c_i^2/I_i + c_j^2/I_j (3.5/m for a solid sphere on
+    a wall). Applied explicitly, the damping alone changes the slip velocity by the factor
+    1 - x per step, x = gamma dt / m_slip; with x near 1 on each of two contacts (a small sphere
+    pinched between the plate and a heavy or adhesive body, loaded far beyond its impact loads)
+    the slip and spin reverse at every step for ever, a period-2 limit cycle that the Rayleigh
+    step and the Hertz contact time do not see. Here the damping over one step is integrated
+    exactly for the slip alone, factor exp(-x): the coefficient becomes
+    gamma (1 - exp(-x)) / x, = gamma (1 - x/2 + ...) on resolved contacts (x << 1: the explicit
+    law to first order) and never more than m_slip / dt.
+
+    Parameters
+    ----------
+    gamma : f64
+        EDEM tangential damping coefficient [N s/m], >= 0.
+    m_slip : f64
+        Effective mass of the contact slip [kg] (see above), > 0.
+    dt : f64
+        Time step [s].
+    """
+    x = gamma * dt / m_slip
+    factor = 1.0 - x / 2.0 + x * x / 6.0  # series of (1 - exp(-x)) / x, exact to 4e-14 here
+    if x > 1e-4:
+        factor = (1.0 - ti.exp(-x)) / x
+    return gamma * factor
+
+
+@ti.func
+def tangential(hist, n, vt, s_t, beta, m_star, m_slip, ft_limit, dt):
     """Mindlin tangential force (no slip) with Coulomb sliding: (ft [N], history [m]).
 
     The shear history is projected into the current tangent plane and incremented by v_t dt;
     force -S_t h - gamma_t v_t while |S_t h| <= ft_limit, else the spring force scaled to the
     Coulomb limit (no damping) and the history reset to match (LIGGGHTS ``tangential history``).
+    gamma_t is EDEM's coefficient made stable for the step by `slip_damping` (m_slip [kg]).
     """
     h = hist - hist.dot(n) * n
     h += vt * dt
-    gamma_t = -2.0 * SQRT_5_6 * beta * ti.sqrt(s_t * m_star)
+    gamma_t = slip_damping(-2.0 * SQRT_5_6 * beta * ti.sqrt(s_t * m_star), m_slip, dt)
     ft_spring = -s_t * h
     ft_spring_mag = ft_spring.norm()
     ft = ft_spring - gamma_t * vt
@@ -273,7 +308,7 @@ def jkr_contact_radius(delta, R_star, E_star, gamma):
 
 
 @ti.func
-def jkr_hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, E_star, G_star, beta, mu, gamma,
+def jkr_hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, m_slip, E_star, G_star, beta, mu, gamma,
                       dt, clamp_normal):
     """EDEM "Hertz-Mindlin with JKR cohesion" force on i for one step (gamma >= 0).
 
@@ -320,7 +355,7 @@ def jkr_hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, E_star, G_star, bet
     fn = f_jkr - gamma_n * vn
     if clamp_normal:
         fn = ti.max(fn, ti.min(f_jkr, 0.0))
-    ft, h = tangential(hist, n, vt, s_t, beta, m_star, mu * ti.abs(fn + f_c), dt)
+    ft, h = tangential(hist, n, vt, s_t, beta, m_star, m_slip, mu * ti.abs(fn + f_c), dt)
     return fn, f_jkr + f_c, ft, h, inside
 
 

@@ -293,7 +293,8 @@ class Engine:
             ma, mb = s.mat[a], s.mat[b]
             r_star = ra * rb / rsum
             m_star = 1.0 / (s.inv_mass[a] + s.inv_mass[b])
-            fn, fn_el, ft, h = hertz_mindlin(delta, n, v_rel, hk, r_star, m_star,
+            m_slip = self._slip_mass(a, b, ca, cb)
+            fn, fn_el, ft, h = hertz_mindlin(delta, n, v_rel, hk, r_star, m_star, m_slip,
                                              s.E_star[ma, mb], s.G_star[ma, mb], s.beta[ma, mb],
                                              s.mu[ma, mb], dt, self.opt_clamp[None])
             hnew = h
@@ -301,6 +302,14 @@ class Engine:
             ta, tb, qa, qb = self._torques(a, b, n, ft, ca, cb, wa, wb, r_star, s.mu_r[ma, mb],
                                            fn_el, fn, dt)
         return fa, ta, tb, qa, qb, hnew
+
+    @ti.func
+    def _slip_mass(self, a, b, ca, cb):
+        """Effective mass of a contact's tangential slip [kg]: 1/m_slip = 1/m_a + 1/m_b
+        + c_a^2/I_a + c_b^2/I_b (each sphere translates and turns)."""
+        s = self.state
+        return 1.0 / (s.inv_mass[a] + s.inv_mass[b] + ca * ca * s.inv_inertia[a]
+                      + cb * cb * s.inv_inertia[b])
 
     @ti.func
     def _torques(self, a, b, n, ft, ca, cb, wa, wb, r_star, mur, load_relative, load_standard, dt):
@@ -357,8 +366,9 @@ class Engine:
             v_rel = (s.vel[a] - ca * wa.cross(n)) - (s.vel[b] + cb * wb.cross(n))
             r_star = ra * rb / rsum
             m_star = 1.0 / (s.inv_mass[a] + s.inv_mass[b])
+            m_slip = self._slip_mass(a, b, ca, cb)
             fn, load, ft, h, inside = jkr_hertz_mindlin(
-                delta, n, v_rel, hk, r_star, m_star, s.E_star[ma, mb], s.G_star[ma, mb],
+                delta, n, v_rel, hk, r_star, m_star, m_slip, s.E_star[ma, mb], s.G_star[ma, mb],
                 s.beta[ma, mb], s.mu[ma, mb], gam, dt, self.opt_clamp[None])
             if inside:
                 hnew = h
@@ -381,8 +391,9 @@ class Engine:
         v_deck = du + w_deck.cross(xc - x_cen)
         v_rel = s.vel[i] - c * wi.cross(n) - v_deck
         mi = s.mat[i]
+        m_slip = 1.0 / (s.inv_mass[i] + c * c * s.inv_inertia[i])
         fn, fn_el, ft, h = hertz_mindlin(delta, n, v_rel, self.wall_hist[slot, i], ri,
-                                         1.0 / s.inv_mass[i], s.E_star[mi, wmat],
+                                         1.0 / s.inv_mass[i], m_slip, s.E_star[mi, wmat],
                                          s.G_star[mi, wmat], s.beta[mi, wmat], s.mu[mi, wmat], dt,
                                          self.opt_clamp[None])
         self.wall_hist[slot, i] = h

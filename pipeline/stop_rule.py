@@ -104,24 +104,35 @@ def _steady(t: float, rule: StopRule, species, mass, feed_time, left_at) -> bool
 EMPTY = "the top deck is empty"   # stop reasons after which no measure can change ...
 REST = "the bed is at rest on a still deck"
 FINAL = (EMPTY, REST)
-REST_SPEED = 1e-3   # [m/s] ... the bed is at rest below this speed ...
-REST_SPIN = 0.1     # [rad/s] ... and this angular speed, at two successive output frames
+REST_SPEED = 1e-3   # [m/s] ... no particle moves faster than this between two output frames
+REST_COLUMNS = ("id", "x", "y", "z")   # what the rule keeps of the last frame (and checkpoints)
 
 
-def bed_motion(frame) -> np.ndarray:
-    """(largest speed [m/s], largest angular speed [rad/s]) of the particles of an output frame
-    (columns vx, vy, vz, wx, wy, wz); zeros for an empty frame."""
+def bed_motion(frame, before, interval: float) -> float:
+    """Largest speed of the particles between two output frames [m/s]: |x - x_before| / interval.
+
+    ``frame`` and ``before`` have columns id, x, y, z [m]; ``interval`` [s] lies between them.
+    A particle of ``frame`` missing from ``before`` (just fed), or no ``before``, gives inf; an
+    empty frame 0. The displacement, not the velocity, is what "at rest" means for the
+    accounting, and it is blind to a sphere that chatters in place (a numerical period-2
+    velocity reversal of a small sphere pinched under a heavy one at a coarse step, see
+    `kernels.contact.slip_damping`), which would otherwise keep a still deck "moving" for ever.
+    """
     if len(frame) == 0:
-        return np.zeros(2)
-    v = np.sqrt(frame["vx"] ** 2 + frame["vy"] ** 2 + frame["vz"] ** 2)
-    w = np.sqrt(frame["wx"] ** 2 + frame["wy"] ** 2 + frame["wz"] ** 2)
-    return np.array([float(np.max(v)), float(np.max(w))])
+        return 0.0
+    if before is None:
+        return math.inf
+    prev = before.set_index("id")[["x", "y", "z"]]
+    now = frame.set_index("id")[["x", "y", "z"]]
+    if not now.index.isin(prev.index).all():
+        return math.inf
+    step = now.to_numpy() - prev.loc[now.index].to_numpy()
+    return float(np.max(np.linalg.norm(step, axis=1))) / interval
 
 
-def at_rest(motion_now, motion_before) -> bool:
-    """True when both frames' `bed_motion` lie below REST_SPEED and REST_SPIN."""
-    limit = np.array([REST_SPEED, REST_SPIN])
-    return bool(np.all(np.asarray(motion_now) < limit) and np.all(np.asarray(motion_before) < limit))
+def at_rest(motion_now: float, motion_before: float) -> bool:
+    """True when the `bed_motion` of two successive frame intervals lies below REST_SPEED."""
+    return motion_now < REST_SPEED and motion_before < REST_SPEED
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ can be rerun without the earlier ones.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -963,8 +964,6 @@ def feed_batch(sim, plan: FeedPlan, k: int, feed: Feed, seed: int) -> list:
 def deck_meta(deck, bed_height: float) -> dict:
     """run.json ``deck`` of the top deck (pipeline/metrics.py): a bent deck as its profile;
     ``periodic_width`` true on a periodic width (stage 3 then marks lateral measures n/a)."""
-    import math
-
     a = deck.inclination_rad
     hy, hz = 0.5 * deck.length * math.cos(a), 0.5 * deck.length * math.sin(a)
     prof = [[-hy, hz], [hy, -hz]]
@@ -1028,7 +1027,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     from pipeline.accounting import Detector, deck_pose, geometry_from_plates
     from pipeline.dem import PARQUET_COLUMNS, check_scenario, write_vtk
     from pipeline.metrics import write_run_tables
-    from pipeline.stop_rule import at_rest, bed_motion, left_times, stop_reason
+    from pipeline.stop_rule import REST_COLUMNS, at_rest, bed_motion, left_times, stop_reason
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -1128,17 +1127,21 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
         flush()
         arrays = CK.engine_state(sim)
         arrays.update(det.state())
-        arrays.update(key=np.array(key), segments=np.array(segments), motion_before=motion_before,
+        arrays.update(key=np.array(key), segments=np.array(segments),
+                      motion_before=np.array(motion_before),
                       wall_s=np.array(wall_before + time.perf_counter() - t_wall))
+        if frame_before is not None:
+            arrays.update({f"frame_before_{c}": frame_before[c].to_numpy() for c in REST_COLUMNS})
         CK.save(ck_path, arrays)
 
     stop = {"signal": None}
     stop_why = None   # the stop rule's reason (pipeline/stop_rule.py), None: runs to dem.duration
     still = m.is_still
-    # the bed's motion at the last output frame (the rest rule compares two frames)
-    motion_before = np.full(2, np.inf)
-    if resumed_from is not None and "motion_before" in latest.data:
-        motion_before = np.asarray(latest.data["motion_before"], float)
+    # the rest rule compares two successive frame intervals: the last frame and its motion
+    motion_before, frame_before = math.inf, None
+    if resumed_from is not None and "frame_before_id" in latest.data:
+        motion_before = float(latest.data["motion_before"])
+        frame_before = pd.DataFrame({c: latest.data[f"frame_before_{c}"] for c in REST_COLUMNS})
     old = {}
     if threading.current_thread() is threading.main_thread():
         def handler(signum, _frame):
@@ -1166,11 +1169,11 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
                 frames.append(frame())
                 left_times(len(info), det.rows[seen:], left_at)
                 seen = len(det.rows)
-                motion_now = bed_motion(frames[-1])
+                motion_now = bed_motion(frames[-1], frame_before, out_every * dt)
                 stop_why = stop_reason(sim.time, spec.until, spec.product, species, mass, fed_at, left_at,
                                        np.arange(0, k + 1, out_every) * dt,
                                        resting=still and at_rest(motion_now, motion_before))
-                motion_before = motion_now
+                motion_before, frame_before = motion_now, frames[-1][list(REST_COLUMNS)]
                 if stop_why is not None:
                     break
             if k % ckpt_every == 0 and k < n_total:

@@ -39,7 +39,7 @@ def _forces(ti, deltas, v_n=0.0, gamma=GAMMA, clamp=0):
         for i in range(d.shape[0]):
             fn, load, ft, h, inside = jkr_hertz_mindlin(
                 d[i], ti.Vector([0.0, 0.0, 1.0]), ti.Vector([0.0, 0.0, vn]),
-                ti.Vector([0.0, 0.0, 0.0]), R_STAR, 1e-5, E_STAR, 0.4 * E_STAR, beta, 0.5, g,
+                ti.Vector([0.0, 0.0, 0.0]), R_STAR, 1e-5, 3e-6, E_STAR, 0.4 * E_STAR, beta, 0.5, g,
                 1e-6, cl)
             out[i, 0] = fn
             out[i, 1] = load
@@ -120,12 +120,12 @@ def test_jkr_law_with_zero_gamma_is_hertz_mindlin(taichi):
         n = taichi.Vector([0.0, 0.0, 1.0])
         v = taichi.Vector([vx, 0.2 * vx, -0.3])
         hist = taichi.Vector([hx, -0.5 * hx, 1e-7])
-        fn, fe, ft, h = hertz_mindlin(delta, n, v, hist, R_STAR, 1e-5, E_STAR, 0.4 * E_STAR,
+        fn, fe, ft, h = hertz_mindlin(delta, n, v, hist, R_STAR, 1e-5, 3e-6, E_STAR, 0.4 * E_STAR,
                                       beta, mu, 1e-6, 0)
         out[0, 0] = taichi.Vector([fn, fe, 1.0])
         out[0, 1] = ft
         out[0, 2] = h
-        fn, fe, ft, h, inside = jkr_hertz_mindlin(delta, n, v, hist, R_STAR, 1e-5, E_STAR,
+        fn, fe, ft, h, inside = jkr_hertz_mindlin(delta, n, v, hist, R_STAR, 1e-5, 3e-6, E_STAR,
                                                   0.4 * E_STAR, beta, mu, 0.0, 1e-6, 0)
         out[1, 0] = taichi.Vector([fn, fe, taichi.cast(inside, taichi.f64)])
         out[1, 1] = ft

@@ -24,7 +24,7 @@ def _pure_pair(ti, delta, n, v_rel, hist, R, m, E, G, beta, mu, dt, clamp):
     @ti.kernel
     def k():
         fn, fn_el, ft, h = hertz_mindlin(delta, ti.Vector(n), ti.Vector(v_rel), ti.Vector(hist),
-                                         R, m, E, G, beta, mu, dt, clamp)
+                                         R, m, m / 3.5, E, G, beta, mu, dt, clamp)
         out[0] = ti.Vector([fn, fn_el, 0.0])
         out[1] = ft
         out[2] = h
@@ -54,7 +54,8 @@ def test_hertz_mindlin_one_pair(taichi):
                                   E, G, beta, 0.5, dt, 0)
     assert h == pytest.approx([1e-9 + 1e-3 * dt, 0, 0], rel=1e-12)   # normal part projected out
     gt = -2 * SQ56 * beta * math.sqrt(s_t * m)
-    assert ft[0] == pytest.approx(-s_t * h[0] - gt * 1e-3, rel=1e-12)
+    x = gt * dt / (m / 3.5)  # the damping integrated over the step for the slip (3.5/m: turning)
+    assert ft[0] == pytest.approx(-s_t * h[0] - gt * (1 - math.exp(-x)) / x * 1e-3, rel=1e-12)
     # sliding: |Ft| = mu |Fn| and the history is reset to the limit
     fn, fn_el, ft, h = _pure_pair(taichi, delta, [0, 0, 1], [0.0, 0, 0], [1e-3, 0, 0], R, m, E,
                                   G, beta, 0.3, dt, 0)
@@ -194,3 +195,51 @@ def test_chung_ooi_3_restitution_clamped(taichi):
     e_out = _restitution_run(clamp=True)
     for e_in, e in zip(E_IN, e_out):
         assert e == pytest.approx(E_CLAMPED[e_in], abs=3e-3)
+
+
+def _pinched(dt, duration=0.3):
+    """Three 3 mm soft, light spheres on a steel plate under a heavy adhesive 18 mm sphere
+    (0.05 N on each, 300 times its weight; JKR 5 J/m^2): the load of a CCF sphere under a root.
+    Returns the small spheres' spins at the last two steps [rad/s]."""
+    r, R, ring = 0.0015, 0.009, 0.004
+    z_big = r + math.sqrt((R + r) ** 2 - ring**2) + 2e-5
+    small = "\n".join(f"  - {{material: ccf, radius: {r}, position: [{ring * math.cos(a)}, "
+                      f"{ring * math.sin(a)}, {r + 1e-6}]}}" for a in (0, 2 * math.pi / 3,
+                                                                          4 * math.pi / 3))
+    sim = Simulation(scenario_from_text(f"""
+dem: {{duration: {duration}, time_step: {dt}, output_interval: {duration}, gravity: [0, 0, -9.81],
+      min_steps_per_contact: 1}}
+materials:
+  ccf: {{density: 250, youngs_modulus: 2.6e6, poisson: 0.3}}
+  heavy: {{density: 5000, youngs_modulus: 1.35e7, poisson: 0.35}}
+  steel: {{density: 7850, youngs_modulus: 2.0e11, poisson: 0.3}}
+interactions:
+  - {{materials: [ccf, steel], restitution: 0.3, friction: 0.5, rolling_friction: 0.05}}
+  - {{materials: [ccf, ccf], restitution: 0.2, friction: 0.6, rolling_friction: 0.1}}
+  - {{materials: [heavy, ccf], restitution: 0.2, friction: 0.5, rolling_friction: 0.1,
+     surface_energy: 5.0}}
+  - {{materials: [heavy, steel], restitution: 0.45, friction: 0.5, rolling_friction: 0.05}}
+deck: {{material: steel, length: 0.05, width: 0.05}}
+particles:
+{small}
+  - {{material: heavy, radius: {R}, position: [0, 0, {z_big}]}}
+"""))
+    sim.advance(int(round(duration / dt)))
+    w0 = sim.by_id("omega")[:3]
+    sim.advance(1)
+    return w0, sim.by_id("omega")[:3]
+
+
+def test_pinched_sphere_settles_at_a_coarse_step(taichi):
+    """The tangential damping must stay stable where a contact's slip mass is small: at 12 us
+    (the quick study's step for 3 mm CCF) the explicit EDEM damping left these spheres spinning
+    at about 150 rad/s after 0.3 s, reversing at every step; with `slip_damping` they follow
+    the slow rocking of the heavy sphere (1.16 rad/s) as at half the step (1.24 rad/s), where
+    the explicit law is stable (the same model, second method)."""
+    spins = []
+    for dt in (12e-6, 6e-6):
+        w0, w1 = _pinched(dt)
+        assert np.all(np.einsum("ij,ij->i", w0, w1) >= 0.0), dt      # no period-2 cycle
+        spins.append(np.linalg.norm(w1, axis=1))
+    assert np.all(spins[1] < 3.0)                                   # [rad/s] the reference
+    assert np.allclose(spins[0], spins[1], rtol=0.25)               # the rocking's phase drifts

@@ -2,6 +2,7 @@
 run that stops by the rule, interrupted and resumed, at the same time as in one go."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -112,19 +113,24 @@ def test_dem_run_stops_by_the_rule_and_resumes_to_the_same_stop(tmp_path):
 
 
 def test_rest_rule_needs_two_quiet_frames_and_the_whole_feed():
-    """bed_motion takes the largest speed and spin of a frame; the bed is at rest only when two
-    successive frames lie below 1 mm/s and 0.1 rad/s; a still deck at rest stops the run once
-    everything is fed (REST), not before."""
+    """bed_motion is the largest displacement between two frames over their interval; a sphere
+    that only chatters in place (its velocity large, its position unchanged) does not count; a
+    particle new since the last frame does; the bed is at rest only when two successive
+    intervals lie below 1 mm/s; a still deck at rest stops the run once everything is fed
+    (REST), not before."""
     import pandas as pd
 
     from pipeline.stop_rule import REST, at_rest, bed_motion
 
-    frame = pd.DataFrame({"vx": [3e-4, 0.0], "vy": [4e-4, 0.0], "vz": [0.0, 2e-4],
-                          "wx": [0.0, 0.03], "wy": [0.0, 0.04], "wz": [0.0, 0.0]})
-    assert np.allclose(bed_motion(frame), [5e-4, 0.05])
-    quiet, rolling, moving = [5e-4, 0.05], [5e-4, 0.2], [2e-3, 0.0]
+    before = pd.DataFrame({"id": [4, 7], "x": [0.0, 0.01], "y": [0.0, 0.0], "z": [0.0, 0.002]})
+    now = pd.DataFrame({"id": [7, 4], "x": [0.01, 3e-6], "y": [0.0, 4e-6], "z": [0.002, 0.0],
+                        "vx": [0.0, 0.0], "wx": [67.0, 0.0]})   # 7: chattering in place
+    assert bed_motion(now, before, 0.01) == pytest.approx(5e-4, rel=1e-12)   # 5 um in 10 ms
+    assert bed_motion(now, before.iloc[:1], 0.01) == math.inf                  # 7 is new
+    assert bed_motion(now, None, 0.01) == math.inf and bed_motion(now.iloc[:0], None, 0.01) == 0
+    quiet, moving = 5e-4, 2e-3
     assert at_rest(quiet, quiet)
-    assert not at_rest(quiet, moving) and not at_rest(moving, quiet) and not at_rest(quiet, rolling)
+    assert not at_rest(quiet, moving) and not at_rest(moving, quiet)
     species, mass, fed, left = _batch()
     frames = np.arange(0, 2.01, 0.1)
     assert stop_reason(2.0, StopRule(0.9), "ginseng", species, mass, fed, left, frames, resting=True).reason == REST
@@ -157,7 +163,10 @@ def test_still_deck_run_stops_at_rest_and_resumes_to_the_same_stop(tmp_path):
     meta = json.loads((tmp_path / "once" / "run.json").read_text())
     assert meta["stop_reason"] == REST and meta["duration"] < 2.0
     last = M.load_run(tmp_path / "once").frames(t_min=meta["duration"] - 1e-9)
-    assert len(last) and bed_motion(last)[0] < REST_SPEED
+    frames = M.load_run(tmp_path / "once").frames()
+    times = np.unique(frames["time"])
+    before = frames[np.isclose(frames["time"], times[-2])]
+    assert len(last) and bed_motion(last, before, times[-1] - times[-2]) < REST_SPEED
     with pytest.raises(S.RunInterrupted):
         S.run_dem(tmp_path / "twice", str(path), "x", 3, still, progress=False,
                   stop_after=0.5 * meta["duration"])
