@@ -130,42 +130,48 @@ spring_design:                        # GB/T 23935-2009 style cylindrical helica
 # --- Stage 2 (DEM) at the paper's deck length, as a periodic strip -----------------------------
 # `screenlab run studies/tlivs.yaml` runs stages 1 -> 2 -> 3 (studies/tlivs_quick.yaml is the
 # scaled-down default job; its header explains each scaling). The deck is the paper's 1.5 m
-# incline with its 0.2 m horizontal ends; across it, a strip 96 mm wide (12 aperture pitches),
-# periodic in x (deck.periodic_width): the bed far from the side plates, which is what the
-# efficiency is made of, at 0.12 of the width's cost. Lateral measures are then not applicable.
+# incline with its 0.2 m horizontal ends; across it, a strip 80 mm wide (10 aperture pitches, as
+# the quick study's), periodic in x (deck.periodic_width): the bed far from the side plates, which
+# is what the efficiency is made of, at 0.1 of the width's cost. Lateral measures are then not
+# applicable. 80 mm is more than the longest root (64 mm) and three neighbour cells.
 #  * ginseng: multi-sphere tapered roots as in studies/tlivs_quick.yaml (head radius 9 mm, tip
-#    3 mm at the mean length 50 mm, 10 spheres, 6.4 g; lengths normal 50 +- 7 mm in 5 classes;
-#    the longest root, 64 mm, is shorter than the strip). The paper's batch per unit width:
-#    [TLIVS]'s 6.31 kg screened at 90.1 % -> M = 7.0 kg over 0.8 m -> 0.84 kg in 96 mm (~130 roots).
-#  * CCF: 1/7 of the ginseng mass (ASSUMPTION: the paper gives no ratio; a loosened substrate
-#    clinging to roots lifted by the harvester), 0.12 kg in the strip, coarse-grained to 3 mm
-#    spheres ([TLIVS]: 1 mm; coarser ones would no longer pass the 5 mm apertures alike):
-#    ~34 000 spheres.
-#  * shear moduli reduced (studies/materials/ginseng_ccf.yaml; Horabik & Molenda 2016).
-#  * fed at 0.24 kg/s (2 kg/s over 0.8 m; ASSUMPTION, [TLIVS] gives no rate) in batches every
-#    0.05 s from a feed box over the horizontal feed section: the batch arrives within 4 s.
-#  * each run lasts until 90 % of the ginseng has left the top deck (dem.until), at most 120 s.
-#  * x, ry, rz: stage 1 leaves them still; ry and rz what-ifs would break the periodicity and are
-#    refused on a periodic strip, x may be imposed (imposed: matched gives x, y, z and rx twins).
-#  * cost (measured, docs/benchmarks.md): the landed charge, 35 000 spheres, steps in ~19 ms on
-#    one thread (1.8e6 sphere-steps/s); the ~50 s the material needs at 0.04 m/s over 1.9 m are
-#    5e6 steps of 1e-5 s: ~26 h per run while the CCF is on the deck. Not yet a 2-hour study: the
-#    time-step study supports 1.2e-5 s at most (README, "Time step"); the rest needs a GPU or a
-#    lighter bed (docs/studies/tlivs.md). Checkpoints every 0.5 s and `--resume` make it a job
-#    that can be stopped and continued.
+#    3 mm at the mean length 50 mm, 10 spheres, 6.4 g; lengths normal 50 +- 7 mm in 5 classes).
+#    The paper's batch per unit width: [TLIVS]'s 6.31 kg screened at 90.1 % -> M = 7.0 kg over
+#    0.8 m -> 0.70 kg in 80 mm (~109 roots, ~1100 spheres).
+#  * CCF: the quick study's charge, 800 spheres of 3 mm (2.8 g, 1/250 of the ginseng mass) fed with
+#    the roots. ASSUMPTION, and a decision on cost: [TLIVS] gives no CCF share; a loosened
+#    substrate of 1/7 of the ginseng mass would be ~30 000 spheres of 3 mm in this strip, steps of
+#    ~17 ms, ~20 h per run (docs/studies/tlivs.md). The CCF passes within the first ~0.3 m of
+#    the deck and hardly changes the roots' transport, so eta, the headline, is measured with the
+#    ginseng at the paper's load; CCF removal here says how the fines pass, not how much of a
+#    real charge would.
+#  * shear moduli reduced (studies/materials/ginseng_ccf.yaml; Horabik & Molenda 2016), no
+#    adhesion, about the quick study's step (17 % of the CCF Rayleigh step, README "Time step").
+#  * fed at 0.2 kg/s (2 kg/s over 0.8 m; ASSUMPTION, [TLIVS] gives no rate) in batches every
+#    0.05 s from a feed box over the horizontal feed section: the batch arrives within 3.5 s.
+#  * each run lasts until 90 % of the ginseng has left the top deck (dem.until), at most 60 s: at
+#    the ~0.04 m/s of the coupled motion the first roots need ~45 s to the discharge end, so the
+#    cap, not the rule, ends most runs; eta at 20 s and at the stop are both reported.
+#  * x, ry, rz: stage 1 leaves them still (one still-deck run, the reference); ry and rz what-ifs
+#    would break the periodicity and are refused on a periodic strip; imposed: matched gives x, y,
+#    z and rx twins at the coupled motion's peak acceleration.
+#  * cost: see docs/studies/tlivs.md (measured wall time of the whole study). Checkpoints every
+#    1 s and `--resume` make it a job that can be stopped and continued.
 dem:
-  duration: 120.0                 # s, the longest a run may last
+  duration: 60.0                  # s, the longest a run may last
   until: {product_fraction: 0.9}  # stop once 90 % of the ginseng has left the top deck
-  time_step: 1.0e-5               # s: >= 10 steps per Hertz contact (checked at start)
+  time_step: 1.15e-5              # s = 16.5 % of the CCF Rayleigh step (the quick study: 17 %):
+                                  # >= 10 steps per Hertz contact at the 8.4 m/s impacts of a
+                                  # drop from the feed box
   output_interval: 0.05           # s
   check_interval: 0.001           # s, accounting
-  checkpoint_interval: 0.5        # s simulated; `screenlab run --resume` continues
+  checkpoint_interval: 1.0        # s simulated; `screenlab run --resume` continues
   threads: 1
 materials_file: materials/ginseng_ccf.yaml
 deck:
   material: steel
   length: 1.5                     # m, inclined section ([TLIVS]: 1.5 m x 0.8 m, 15 deg)
-  width: 0.096                    # m, a periodic strip of the 0.8 m deck (12 x 8 mm pitch)
+  width: 0.08                     # m, a periodic strip of the 0.8 m deck (10 x 8 mm pitch)
   periodic_width: true
   inclination_deg: 15
   thickness: 0.003                # m (mass model above)
@@ -177,18 +183,19 @@ deck:
   centre_of_mass: [0, 0, -0.069]  # m: the body's centre 0.069 m below the inclined deck's centre
   bed_height: 0.1
 feed:
-  box_min: [-0.048, -0.92, 0.22]  # m, deck frame, over the feed section (its surface at z = 0.194)
-  box_max: [0.048, -0.56, 0.52]
+  box_min: [-0.04, -0.92, 0.22]   # m, deck frame, over the feed section (its surface at z = 0.194)
+  box_max: [0.04, -0.56, 0.52]
   seed: 1
-  rate: 0.24                      # kg/s (assumption, see above)
-  interval: 0.05                  # s between batches (12 g each)
+  rate: 0.2                       # kg/s (assumption, see above)
+  interval: 0.05                  # s between batches (10 g each)
   species:
-    - {name: ginseng, material: ginseng, mass: 0.84, classes: 5,
+    - {name: ginseng, material: ginseng, mass: 0.70, classes: 5,
        length: {mean: 0.05, std: 0.007, min: 0.036, max: 0.064},
        shape: {kind: root, head_radius: 0.009, tip_radius: 0.003}}
-    - {name: ccf, material: ccf, mass: 0.12,
+    - {name: ccf, material: ccf, count: 800,
        diameter: {mean: 0.003, std: 0.0002, min: 0.0026, max: 0.0034}}
 runs: [x, y, z, rx, ry, rz, coupled]
+imposed: matched                  # what-ifs: x, y, z and rx alone at the coupled peak acceleration
 report:
   product: ginseng
   fines: ccf
