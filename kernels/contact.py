@@ -102,9 +102,10 @@ def hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, m_slip, E_star, G_star,
     Notes
     -----
     Sn = 2E* sqrt(R* delta), St = 8G* sqrt(R* delta); damping -2 sqrt(5/6) beta sqrt(S m*) v
-    in each direction (EDEM), the tangential one integrated over the step by `slip_damping`. The old history is projected into the current tangent plane, then
-    incremented by v_t dt; when |St h| > mu |Fn| the spring is reset to the Coulomb limit and
-    damping is dropped (LIGGGHTS ``tangential history``).
+    in each direction (EDEM), the tangential one integrated over the step by `slip_damping`.
+    The old history is projected into the current tangent plane, then incremented by v_t dt;
+    when |St h| > mu |Fn| the spring is reset to the Coulomb limit and damping is dropped
+    (LIGGGHTS ``tangential history``).
     """
     sqrt_rd = ti.sqrt(R_star * delta)
     s_n = 2.0 * E_star * sqrt_rd
@@ -308,8 +309,8 @@ def jkr_contact_radius(delta, R_star, E_star, gamma):
 
 
 @ti.func
-def jkr_hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, m_slip, E_star, G_star, beta, mu, gamma,
-                      dt, clamp_normal):
+def jkr_hertz_mindlin(delta, n, v_rel, hist, R_star, m_star, m_slip, E_star, G_star, beta, mu,
+                      gamma, dt, clamp_normal):
     """EDEM "Hertz-Mindlin with JKR cohesion" force on i for one step (gamma >= 0).
 
     Same arguments and returns as `hertz_mindlin`, plus ``gamma`` the surface energy [J/m^2];
