@@ -6,8 +6,8 @@ product has left the top deck, or the deck is empty, or (continuous feed) the ou
 matched the inflow for a while and a measuring window has followed; ``dem.duration`` is the
 longest it may last. The rule is evaluated on the host at every output frame, from each
 particle's feed time and the time it left the top deck (and, for the rest rule below, the
-bed's largest speeds at the last two frames, which the run's checkpoint keeps), so a resumed
-run stops exactly where the uninterrupted one does.
+bed's largest displacement over the last output interval and the frame before it, which the
+run's checkpoint keeps), so a resumed run stops exactly where the uninterrupted one does.
 
 Study keys (``dem.until``; all optional, a rule applies when its keys are given)::
 
@@ -19,9 +19,10 @@ Study keys (``dem.until``; all optional, a rule applies when its keys are given)
 
 Independently of these keys a run stops when every particle of its feed plan has been fed and
 has left the top deck ("the top deck is empty"), and a run on a still deck stops once every
-particle has been fed and the bed is at rest: at two successive output frames no particle moves
-faster than 1 mm/s or turns faster than 0.1 rad/s. Static friction then holds every particle
-where it is, so no measure can change any more (a bed that creeps or rolls keeps running).
+particle has been fed and the bed is at rest: over each of the last two output intervals no
+particle has moved farther than 1 mm/s times the interval. Static friction then holds every
+particle where it is, so no measure can change any more (a bed that creeps or rolls keeps
+running; a sphere that only spins or chatters in place does not).
 """
 
 from __future__ import annotations

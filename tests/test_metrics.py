@@ -64,6 +64,24 @@ def test_eta_at_after_the_end_only_for_an_empty_deck(tmp_path):
     assert row["product_recovery_at [-]"] == pytest.approx(0.8, rel=1e-12) == row["product_recovery [-]"]
 
 
+def test_eta_at_after_the_end_once_all_the_product_has_left(tmp_path):
+    """Without ginseng 9 (on the deck) and 10 (not yet fed) every planned ginseng has left the
+    top deck by the end, while a CCF sphere is still on it: eta can no longer change, so eta
+    after the end is the final 8/9. Either one alone keeps it unknown."""
+    def case(drop):
+        folder = accounting_case(tmp_path / "-".join(map(str, drop)))
+        for name in ("particle_info", "particles"):
+            path = folder / f"{name}.parquet"
+            table = pd.read_parquet(path)
+            table[~table["id"].isin(drop)].to_parquet(path, index=False)
+        return M.analyse_run(folder, eta_at=3.0).row()
+    row = case([9, 10])
+    assert row["on_deck [kg]"] == pytest.approx(0.001, rel=1e-12)
+    assert row["product_recovery_at [-]"] == pytest.approx(8 / 9, rel=1e-12) == row["product_recovery [-]"]
+    assert np.isnan(case([9])["product_recovery_at [-]"])    # ginseng 10 is still to be fed at 5 s
+    assert np.isnan(case([10])["product_recovery_at [-]"])   # ginseng 9 is still on the deck
+
+
 def test_species_roles_from_run_json(tmp_path):
     """The same run with its species called potato and soil, the roles in run.json: the same
     eta, removal and T50 as under the default names; without roles the default names find nothing."""
