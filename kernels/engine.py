@@ -107,11 +107,14 @@ class Engine:
     small_radius : float
         Spheres up to this radius [m] also get a fine neighbour grid (`kernels.neighbour`,
         `kernels.neighbour.two_level_split`); 0 = one grid.
+    parallel_scans : bool or None
+        The list build's prefix sums and cell fills in parallel; None = on GPU backends, where
+        a serial loop would run on one GPU thread (`kernels.neighbour.CellGrid`).
     """
 
     def __init__(self, capacity, lo, hi, max_radius, skin=None, clamp_normal_force=False,
                  rolling_model="standard", resort_every=25, pair_capacity=None, period_x=None, batched=None,
-                 small_radius=0.0):
+                 small_radius=0.0, parallel_scans=None):
         if rolling_model not in ROLLING_MODELS:
             raise ValueError(f"rolling_model: {rolling_model!r} not in {ROLLING_MODELS}")
         self.clamp = bool(clamp_normal_force)
@@ -137,7 +140,7 @@ class Engine:
         self.periodic = self.period_x > 0.0
         self.nb = Neighbours(self.state, lo, hi, cell, self.skin,
                              pair_capacity or 16 * capacity, period=self.period_x,
-                             small_radius=small_radius)
+                             small_radius=small_radius, parallel_scans=parallel_scans)
         self.resort_every = int(resort_every)
         self.force_hooks = []
         self.integrate_hooks = []

@@ -3,8 +3,11 @@
 Built every few steps (when some sphere has moved more than half the skin since the last build):
 
 1. bin the live spheres into a uniform grid (cell size >= largest diameter + skin) by a
-   counting sort: integer atomic counts, a serial prefix sum and a serial fill, so the order of
-   spheres in a cell is the index order whatever the thread count;
+   counting sort: integer atomic counts, a prefix sum and a fill, so the order of spheres in a
+   cell is the index order whatever the thread count. On the CPU the prefix sums and the fill
+   are serial loops; on GPU backends (``parallel_scans``) they run in parallel: a chunked
+   prefix sum (`exclusive_scan`), a fill by integer atomics, then each cell sorted back into
+   index order -- the same integers, so the same lists, either way;
 2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured);
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: the contact
    loop gathers each pair from both sides, no float atomics), prefix-sum them into CSR offsets;
@@ -37,6 +40,60 @@ import math
 
 import numpy as np
 import taichi as ti
+
+
+SCAN_CHUNK = 256   # entries one thread adds up in the parallel prefix sum
+
+
+def parallel_scans_default() -> bool:
+    """True on GPU backends, where a serial loop runs on one GPU thread; False on the CPU,
+    whose few threads run the serial loops at little cost (the same result either way)."""
+    return ti.lang.impl.current_cfg().arch not in (ti.x64, ti.arm64)
+
+
+@ti.func
+def exclusive_scan(src: ti.template(), dst: ti.template(), m, chunk_sum: ti.template(),
+                   chunk_off: ti.template(), parallel: ti.template()):
+    """dst[k] = src[0] + ... + src[k - 1] for k = 0..m (dst[0] = 0, dst[m] = the total).
+
+    Integers, so every order of summation gives the same result. ``parallel``: chunks of
+    SCAN_CHUNK entries are added up one chunk per thread, the chunk totals are scanned serially
+    (chunk_sum, chunk_off: at least m / SCAN_CHUNK + 2 entries), then each chunk is written from
+    its offset. Else one serial pass. Call it at a kernel's top level (its loops are the
+    kernel's outermost loops).
+    """
+    if ti.static(parallel):
+        n_chunks = (m + SCAN_CHUNK - 1) // SCAN_CHUNK
+        for c in range(n_chunks):
+            total = 0
+            for k in range(c * SCAN_CHUNK, ti.min((c + 1) * SCAN_CHUNK, m)):
+                total += src[k]
+            chunk_sum[c] = total
+        ti.loop_config(serialize=True)
+        for c in range(n_chunks + 1):
+            if c == 0:
+                chunk_off[0] = 0
+            else:
+                chunk_off[c] = chunk_off[c - 1] + chunk_sum[c - 1]
+        for c in range(n_chunks):
+            run = chunk_off[c]
+            for k in range(c * SCAN_CHUNK, ti.min((c + 1) * SCAN_CHUNK, m)):
+                dst[k] = run
+                run += src[k]
+        dst[m] = chunk_off[n_chunks]
+    else:
+        ti.loop_config(serialize=True)
+        for k in range(m + 1):
+            if k == 0:
+                dst[0] = 0
+            else:
+                dst[k] = dst[k - 1] + src[k - 1]
+
+
+def _scan_fields(m):
+    """The chunk_sum and chunk_off fields of `exclusive_scan` for up to m entries."""
+    size = m // SCAN_CHUNK + 2
+    return ti.field(ti.i32, shape=size), ti.field(ti.i32, shape=size)
 
 
 def _pow2(k):
@@ -81,13 +138,16 @@ class CellGrid:
         nx = floor(W / cell_size) columns, nx >= 3 (else ValueError).
     layout : ALL_SPHERES, LARGE_SMALL or SMALL_ONLY
         What each cell holds (bucket ``b`` of a sphere: its cell, or 2 x cell + small).
+    parallel_scans : bool
+        Prefix sum and fill in parallel (GPU backends) or serially (CPU); the same result.
 
     Raises ValueError when the box needs more than 50 million cells.
     """
 
-    def __init__(self, state, lo, hi, cell_size, period, layout=ALL_SPHERES):
+    def __init__(self, state, lo, hi, cell_size, period, layout=ALL_SPHERES, parallel_scans=False):
         self.state = state
         self.layout = layout
+        self.parallel = bool(parallel_scans)
         lo = np.array(lo, float)
         hi = np.array(hi, float)
         inv_h = np.full(3, 1.0 / cell_size)
@@ -123,6 +183,10 @@ class CellGrid:
         self.start = ti.field(ti.i32, shape=self.n_buckets + 2)
         self.spheres = ti.field(ti.i32, shape=state.capacity)   # sphere indices, bucket order
         self.bucket = ti.field(ti.i32, shape=state.capacity)
+        self.chunk_sum, self.chunk_off = _scan_fields(max(self.n_buckets + 1, state.capacity))
+        if self.parallel:
+            self.unheld = ti.field(ti.i32, shape=state.capacity)
+            self.unheld_rank = ti.field(ti.i32, shape=state.capacity + 1)
 
     @ti.func
     def cell_of(self, x, periodic: ti.template()):
@@ -168,8 +232,8 @@ class CellGrid:
 
     @ti.kernel
     def _bin(self, n: ti.i32, n_used: ti.i32, small_radius: ti.f64, periodic: ti.template()):
-        """Integer atomic counts, a serial prefix sum and a serial fill over the n_used buckets
-        of the box (not the whole storage), so a bucket lists its spheres in index order."""
+        """Integer atomic counts, a prefix sum and a fill over the n_used buckets of the box
+        (not the whole storage), so a bucket lists its spheres in index order."""
         s = self.state
         for b in range(n_used + 1):
             self.count[b] = 0
@@ -187,17 +251,33 @@ class CellGrid:
                         b = c
             self.bucket[i] = b
             ti.atomic_add(self.count[b], 1)
-        ti.loop_config(serialize=True)
-        for b in range(n_used + 2):
-            if b == 0:
-                self.start[0] = 0
-            else:
-                self.start[b] = self.start[b - 1] + self.count[b - 1]
-        ti.loop_config(serialize=True)
-        for i in range(n):
-            b = self.bucket[i]
-            self.spheres[self.start[b + 1] - self.count[b]] = i
-            self.count[b] -= 1
+        exclusive_scan(self.count, self.start, n_used + 1, self.chunk_sum, self.chunk_off,
+                       self.parallel)
+        if ti.static(self.parallel):
+            # the spheres not held (often many, after a long run) get their rank by a prefix sum
+            for i in range(n):
+                self.unheld[i] = ti.cast(self.bucket[i] == n_used, ti.i32)
+            exclusive_scan(self.unheld, self.unheld_rank, n, self.chunk_sum, self.chunk_off, True)
+            for i in range(n):   # the others take slots in any order ...
+                b = self.bucket[i]
+                if b == n_used:
+                    self.spheres[self.start[b] + self.unheld_rank[i]] = i
+                else:
+                    self.spheres[self.start[b + 1] - ti.atomic_sub(self.count[b], 1)] = i
+            for b in range(n_used):   # ... then each cell's bucket is put back in index order
+                for k in range(self.start[b] + 1, self.start[b + 1]):
+                    v = self.spheres[k]
+                    q = k
+                    while q > self.start[b] and self.spheres[q - 1] > v:
+                        self.spheres[q] = self.spheres[q - 1]
+                        q -= 1
+                    self.spheres[q] = v
+        else:
+            ti.loop_config(serialize=True)
+            for i in range(n):
+                b = self.bucket[i]
+                self.spheres[self.start[b + 1] - self.count[b]] = i
+                self.count[b] -= 1
 
 
 def two_level_split(radii, skin, max_radius):
@@ -255,10 +335,15 @@ class Neighbours:
         Spheres of radius <= this [m] are 'small' and also binned in a fine grid of cells
         2 small_radius + skin (`two_level_split`); 0 = one grid. Ignored (one grid) when the
         fine cells would not be at most half the coarse ones, or would be too many.
+    parallel_scans : bool or None
+        Prefix sums and cell fills in parallel (`CellGrid`); None: on GPU backends only.
     """
 
-    def __init__(self, state, lo, hi, cell_size, skin, pair_capacity, period=0.0, small_radius=0.0):
+    def __init__(self, state, lo, hi, cell_size, skin, pair_capacity, period=0.0, small_radius=0.0,
+                 parallel_scans=None):
         self.state = state
+        if parallel_scans is None:
+            parallel_scans = parallel_scans_default()
         self.skin = float(skin)
         self.period = float(period)
         self.periodic = self.period > 0.0
@@ -266,13 +351,13 @@ class Neighbours:
         self.fine = None
         if small_radius > 0.0 and fine_size <= 0.5 * cell_size:
             try:
-                self.fine = CellGrid(state, lo, hi, fine_size, self.period, SMALL_ONLY)
+                self.fine = CellGrid(state, lo, hi, fine_size, self.period, SMALL_ONLY, parallel_scans)
             except ValueError:   # too many fine cells: one grid
                 self.fine = None
         self.two_level = self.fine is not None
         self.small_radius = float(small_radius) if self.two_level else 0.0
         self.grid = CellGrid(state, lo, hi, cell_size, self.period,
-                             LARGE_SMALL if self.two_level else ALL_SPHERES)
+                             LARGE_SMALL if self.two_level else ALL_SPHERES, parallel_scans)
         self.grid_dims = self.grid.dims_host
         cap = state.capacity
         self.period_f = ti.field(ti.f64, shape=())     # W [m] (0: not periodic)
@@ -418,12 +503,8 @@ class Neighbours:
             if self.state.alive[i]:
                 c = self._scan_neighbours(i, False, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.nbr_count[i] = c
-        ti.loop_config(serialize=True)
-        for i in range(n + 1):
-            if i == 0:
-                self.off[0] = 0
-            else:
-                self.off[i] = self.off[i - 1] + self.nbr_count[i - 1]
+        exclusive_scan(self.nbr_count, self.off, n, self.grid.chunk_sum, self.grid.chunk_off,
+                       self.grid.parallel)
         self.total[None] = self.off[n]
         self.overflow[None] = 0
         if self.off[n] > pair_capacity:

@@ -172,8 +172,8 @@ spring_design:                        # GB/T 23935-2009 style cylindrical helica
 
 # --- Stage 2 (DEM), scaled as described at the top --------------------------------------------
 dem:
-  duration: 7.0                   # s, the longest a run may last
-  until: {product_fraction: 0.9}  # stop once 90 % of the ginseng has left the top deck
+  duration: 9.0                   # s, the longest a run may last
+  until: {product_fraction: 1.0}  # stop once all the ginseng has left the top deck
   time_step: 1.2e-5               # s = 17 % of the CCF Rayleigh step ([TLIVS]: 5 %); the largest
                                   # step with >= 10 steps per Hertz contact at 6 m/s impacts
   output_interval: 0.05           # s, frames for stage 3
@@ -183,21 +183,21 @@ dem:
 materials_file: materials/ginseng_ccf.yaml
 deck:
   material: steel
-  length: 0.3                     # m, inclined section (paper 1.5 m)
+  length: 0.25                    # m, inclined section (paper 1.5 m)
   width: 0.08                     # m, a periodic strip (10 x 8 mm pitch; paper 0.8 m)
   periodic_width: true
   inclination_deg: 15             # [TLIVS]
   thickness: 0.003                # m
   apertures: {diameter: 0.005, pitch: 0.008, pattern: square}   # [TLIVS]: 5 mm holes
-  bent: {feed_length: 0.06, discharge_length: 0.04}            # horizontal ends ([TLIVS] Fig. 2)
+  bent: {feed_length: 0.06, discharge_length: 0.0}             # horizontal feed end ([TLIVS] Fig. 2)
   side_walls: false               # periodic across the width
   end_walls: feed                 # back plate of the feed end
   stack: [{offset: [0, 0, -0.06], apertures: null}]            # second deck, collects the fines
   centre_of_mass: [0, 0, -0.069]  # m: body centre 0.069 m below the inclined section's centre
   bed_height: 0.06                # m, bed layer for the stage-3 distribution measures
 feed:
-  box_min: [-0.04, -0.2, 0.06]    # m, deck frame: over the feed section and the crest
-  box_max: [0.04, -0.1, 0.2]
+  box_min: [-0.04, -0.175, 0.06]  # m, deck frame: over the feed section and the crest
+  box_max: [0.04, -0.075, 0.2]
   seed: 1
   species:
     - {name: ginseng, material: ginseng, count: 24, classes: 5,
@@ -206,8 +206,9 @@ feed:
     - {name: ccf, material: ccf, count: 800,
        diameter: {mean: 0.003, std: 0.0002, min: 0.0026, max: 0.0034}}
 runs: [x, y, z, rx, ry, rz, coupled]
+seeds: [1, 2, 3]                  # three charges: the differences from the still deck are paired
 report:
   product: ginseng
   fines: ccf
-  eta_at: 6.0                     # s: eta of every run at one time, whatever its stop
-  compare: ["product_recovery_at [-]"]   # the differences table tests eta at 6 s (one Holm family)
+  eta_at: 9.0                     # s: eta of every run at one time, whatever its stop
+  compare: ["product_recovery_at [-]"]   # the differences table tests eta at 9 s (one Holm family)

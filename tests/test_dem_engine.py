@@ -69,11 +69,11 @@ def test_energy_conserved_elastic_frictionless_bed(taichi):
     assert max(errs) < 5e-3 * abs(e0)
 
 
-def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=0.015):
+def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=0.015, arch="cpu"):
     import taichi as ti
     from kernels import init_taichi
 
-    init_taichi(threads=threads)
+    init_taichi(arch=arch, threads=threads)
     try:
         sim = Simulation(bed(count=120, resort_every=resort_every, top=top),
                          pair_capacity=pair_capacity)
@@ -191,6 +191,64 @@ def test_two_level_list_matches_brute_force(taichi, period):
     assert len(got) == len(set(got))
     assert set(got) == set(zip(*np.nonzero(near)))
     assert near[:n_s, :n_s].sum() > 200 and near[:n_s, n_s:].sum() > 50   # both kinds of pair
+
+
+def cloud_lists(parallel, period=0.0):
+    """A bidisperse cloud of 630 spheres (600 of 1.5 mm, 30 of 9 mm; 40 of them dead, indices
+    shuffled) listed by an Engine on the current backend: (grid starts, grid spheres, fine
+    starts, fine spheres, offsets, list entries) as arrays."""
+    from kernels.engine import Engine
+    from kernels.neighbour import two_level_split
+
+    rng = np.random.default_rng(3)
+    n_s, n_l = 600, 30
+    n = n_s + n_l
+    pos = rng.uniform(0, 1, (n, 3)) * [0.12, 0.08, 0.04] - [0.06, 0.04, 0.0]
+    rad = np.r_[rng.uniform(0.0013, 0.0017, n_s), rng.uniform(0.008, 0.01, n_l)]
+    order = rng.permutation(n)   # index order unlike the spatial one
+    alive = np.ones(n, int)
+    alive[rng.choice(n, 40, replace=False)] = 0
+    eng = Engine(n, lo=[-0.07, -0.05, -0.01], hi=[0.07, 0.05, 0.07], max_radius=rad.max(),
+                 skin=0.002, period_x=period or None,
+                 small_radius=two_level_split(rad, 0.002, rad.max()), parallel_scans=parallel)
+    assert eng.nb.two_level and eng.nb.grid.parallel == parallel
+    eng.state.set_pair_table(*([np.zeros((1, 1))] * 5))
+    eng.set_particles(pos=pos[order], vel=np.zeros((n, 3)), omega=np.zeros((n, 3)),
+                      radius=rad[order], inv_mass=np.ones(n), inv_inertia=np.ones(n),
+                      mat=np.zeros(n, int), alive=alive)
+    eng.resort_every = 0
+    eng.rebuild()
+    nb = eng.nb
+    return [nb.grid.start.to_numpy()[: nb.grid.n_used + 2], nb.grid.spheres.to_numpy()[:n],
+            nb.fine.start.to_numpy()[: nb.fine.n_used + 2], nb.fine.spheres.to_numpy()[:n],
+            nb.off.to_numpy()[: n + 1], nb.nbr.to_numpy()[: nb.n_pairs]]
+
+
+@pytest.mark.parametrize("period", [0.0, 0.12])
+def test_parallel_scans_build_the_serial_lists(taichi, period):
+    """The GPU path of the list build, forced on the CPU: chunked prefix sums, a cell fill by
+    integer atomics, each cell sorted back. Over 3 scan chunks, with the large spheres unheld
+    by the fine grid and 40 dead spheres: every bucket, offset and list entry equals the
+    serial build's."""
+    from kernels.neighbour import SCAN_CHUNK
+
+    serial, parallel = cloud_lists(False, period), cloud_lists(True, period)
+    assert serial[0][-1] == 630 and serial[4][-1] > 1000 and 630 > 2 * SCAN_CHUNK
+    for a, b in zip(serial, parallel):
+        assert np.array_equal(a, b)
+
+
+def test_parallel_scans_do_not_change_a_run(monkeypatch):
+    """The walled bead bed of 120 spheres, 300 steps with re-sorts, list builds by the serial
+    and by the parallel path: identical bits (integers only, the same lists)."""
+    from kernels import neighbour
+
+    a, info = _bed_state()
+    monkeypatch.setattr(neighbour, "parallel_scans_default", lambda: True)
+    b, _ = _bed_state()
+    assert info[1] > 2
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
 
 
 def test_two_level_split_only_where_it_pays():
