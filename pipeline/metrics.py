@@ -76,7 +76,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import DOF_NAMES
-from pipeline.stop_rule import FINAL
+from pipeline.stop_rule import EMPTY, FINAL
 from pipeline.config import ConfigError
 
 PRODUCT = "ginseng"   # default product: the species that should report to the overflow ([TLIVS])
@@ -428,7 +428,13 @@ def load_run(folder: str | Path) -> RunData:
     times = pq.read_table(ppath, columns=["time"]).column("time").to_numpy()
     if len(times) == 0:
         raise ConfigError(str(ppath), "holds no rows")
-    return RunData(folder, meta, deck, info, events.reset_index(drop=True), np.unique(times))
+    times = np.unique(times)
+    end = float(meta.get("duration", times[-1]))
+    if meta.get("stop_reason") == EMPTY and end > times[-1] + 1e-9:
+        # the run stopped at an output time with no particle left anywhere: that frame has no
+        # rows, but the events up to it count (the last discharges happen after the last rows)
+        times = np.append(times, end)
+    return RunData(folder, meta, deck, info, events.reset_index(drop=True), times)
 
 
 # ----------------------------------------------------------------------------- writing a run folder

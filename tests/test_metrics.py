@@ -82,6 +82,29 @@ def test_eta_at_after_the_end_once_all_the_product_has_left(tmp_path):
     assert np.isnan(case([10])["product_recovery_at [-]"])   # ginseng 9 is still on the deck
 
 
+def test_a_run_that_ends_with_nothing_left_counts_its_last_events(tmp_path):
+    """Two ginseng (discharged at 0.3 and 0.7 s) and a CCF sphere (through at 0.2 s, off the
+    second deck at 0.6 s); frames at 0 and 0.5 s, and the run stops empty at 1.0 s, a frame
+    with no rows. eta counts both roots (1.0, not 0.5), and only so when run.json says the top
+    deck was empty."""
+    info = pd.DataFrame({"id": [0, 1, 2], "species": ["ginseng", "ginseng", "ccf"],
+                         "mass": [0.05, 0.05, 0.001], "size": [0.03, 0.03, 0.003], "feed_time": [0.0] * 3})
+    events = pd.DataFrame([(0, "discharged", 0, 0.3), (2, "passed_deck", 0, 0.2), (2, "discharged", 1, 0.6),
+                           (1, "discharged", 0, 0.7)], columns=["id", "event", "deck", "time"])
+    events["x"], events["y"], events["z"] = 0.0, 0.75, -0.2
+    frames = pd.concat([frame_rows(DK, 0.0, [0, 1, 2], [(0.0, 0.0, 0.015)] * 3),
+                        frame_rows(DK, 0.5, [1, 2], [(0.0, 0.5, 0.015), (0.0, 0.5, -0.1)])], ignore_index=True)
+    folder = write_run(tmp_path / "r", info, events, frames, duration=1.0,
+                       extra={"stop_reason": "the top deck is empty"})
+    row = M.analyse_run(folder).row()
+    assert row["t_end [s]"] == 1.0 and row["product_recovery [-]"] == pytest.approx(1.0, rel=1e-12)
+    assert row["fines_removal [-]"] == pytest.approx(1.0, rel=1e-12)
+    meta = json.loads((folder / "run.json").read_text())
+    (folder / "run.json").write_text(json.dumps(dict(meta, stop_reason="dem.duration (1 s)")))
+    row = M.analyse_run(folder).row()
+    assert row["t_end [s]"] == 0.5 and row["product_recovery [-]"] == pytest.approx(0.5, rel=1e-12)
+
+
 def test_species_roles_from_run_json(tmp_path):
     """The same run with its species called potato and soil, the roles in run.json: the same
     eta, removal and T50 as under the default names; without roles the default names find nothing."""

@@ -163,9 +163,11 @@ def test_matched_what_ifs_beside_the_stage1_runs():
     imposed = S.matched_what_ifs(spec, s1.motion)
     coupled = S.run_motion(s1.motion, "coupled", spec.centre_of_mass)
     centre = np.zeros((1, 3))
-    a = np.radians(15)                 # the quick deck: 0.3 m at 15 deg, flat ends 0.06 and 0.04 m, 0.08 m wide
-    ends = [(-(0.15 * np.cos(a) + 0.06), 0.15 * np.sin(a)), (0.15 * np.cos(a) + 0.04, -0.15 * np.sin(a))]
-    corners = np.array([[sx * 0.04, y, z] for sx in (-1, 1) for y, z in ends])
+    deck = cfg["deck"]                 # the quick deck: an incline at 15 deg with flat ends, 0.08 m wide
+    a, h = np.radians(deck["inclination_deg"]), deck["length"] / 2
+    feed, discharge = deck["bent"]["feed_length"], deck["bent"]["discharge_length"]
+    ends = [(-(h * np.cos(a) + feed), h * np.sin(a)), (h * np.cos(a) + discharge, -h * np.sin(a))]
+    corners = np.array([[sx * deck["width"] / 2, y, z] for sx in (-1, 1) for y, z in ends])
     for run in ("x_matched", "z_matched", "rx_matched", "rz_matched"):
         m = S.run_motion(s1.motion, run, spec.centre_of_mass, imposed)
         assert S.drive_label(s1.motion, run, imposed) == "imposed (matched)"

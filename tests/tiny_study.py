@@ -16,6 +16,7 @@ def tiny_config(**dem):
                        "checkpoint_interval": 0.05, "threads": 1, **dem})
     cfg["dem"].pop("until", None)
     cfg.pop("report", None)
+    cfg.pop("seeds", None)   # one charge (feed.seed) unless a test asks for more
     cfg["deck"].update({"length": 0.2, "width": 0.1, "bent": {"feed_length": 0.0, "discharge_length": 0.02},
                         "periodic_width": False, "side_walls": True,
                         "end_walls": "none", "stack": [{"offset": [0, 0, -0.05], "apertures": None}]})
