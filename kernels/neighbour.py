@@ -69,12 +69,7 @@ def exclusive_scan(src: ti.template(), dst: ti.template(), m, chunk_sum: ti.temp
             for k in range(c * SCAN_CHUNK, ti.min((c + 1) * SCAN_CHUNK, m)):
                 total += src[k]
             chunk_sum[c] = total
-        ti.loop_config(serialize=True)
-        for c in range(n_chunks + 1):
-            if c == 0:
-                chunk_off[0] = 0
-            else:
-                chunk_off[c] = chunk_off[c - 1] + chunk_sum[c - 1]
+        _serial_scan(chunk_sum, chunk_off, n_chunks)
         for c in range(n_chunks):
             run = chunk_off[c]
             for k in range(c * SCAN_CHUNK, ti.min((c + 1) * SCAN_CHUNK, m)):
@@ -82,12 +77,18 @@ def exclusive_scan(src: ti.template(), dst: ti.template(), m, chunk_sum: ti.temp
                 run += src[k]
         dst[m] = chunk_off[n_chunks]
     else:
-        ti.loop_config(serialize=True)
-        for k in range(m + 1):
-            if k == 0:
-                dst[0] = 0
-            else:
-                dst[k] = dst[k - 1] + src[k - 1]
+        _serial_scan(src, dst, m)
+
+
+@ti.func
+def _serial_scan(src: ti.template(), dst: ti.template(), m):
+    """`exclusive_scan` in one serial pass."""
+    ti.loop_config(serialize=True)
+    for k in range(m + 1):
+        if k == 0:
+            dst[0] = 0
+        else:
+            dst[k] = dst[k - 1] + src[k - 1]
 
 
 def _scan_fields(m):

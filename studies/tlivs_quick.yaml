@@ -1,24 +1,27 @@
 # TLIVS quick study: the default study (README, command 1). Stage 1 = studies/tlivs.yaml exactly (copied
 # below, unchanged); stage 2 is a SCALED-DOWN DEM of [TLIVS]'s screen, sized so that eta -- the ginseng
-# screened out over the discharge end over the ginseng fed ([TLIVS] Eq. 57) -- is measured over the
-# material's stay on the deck, and so that the five distinct runs of one seed finish within 15 minutes
-# on 2 cores (docs/studies/tlivs.md). What is scaled and why:
+# screened out over the discharge end over the ginseng fed ([TLIVS] Eq. 57) -- is measured once it has
+# levelled off, and so that all its runs, three seeds of each, finish within 15 minutes on 2 cores
+# (docs/studies/tlivs.md). What is scaled and why:
 #
-#  * deck: a 0.3 m inclined section (the paper's is 1.5 m) with horizontal feed and discharge sections
-#    of 0.06 and 0.04 m ([TLIVS] Fig. 2: a bent plate with horizontal ends), 15 deg, the paper's 5 mm
-#    square apertures (8 mm pitch), a solid second deck 0.06 m below. PERIODIC ACROSS ITS WIDTH: an
-#    80 mm strip (10 pitches) standing for the middle of a wide deck, no side plates. 80 mm is more
-#    than the longest root (64 mm) and three neighbour cells (3 x 20 mm). At the ~0.04 m/s that
-#    stage 1's coupled motion gives the bed, a root needs ~7 s to cross: the length is what a 7 s
-#    run can clear. The body's centre of mass stays 0.069 m below the inclined section's centre
-#    (studies/tlivs.yaml).
+#  * deck: a 0.25 m inclined section (the paper's is 1.5 m), 15 deg, with the horizontal feed section
+#    of [TLIVS] Fig. 2 (0.06 m) and NO horizontal discharge section, the paper's 5 mm square apertures
+#    (8 mm pitch), a solid second deck 0.06 m below. PERIODIC ACROSS ITS WIDTH: an 80 mm strip (10
+#    pitches) standing for the middle of a wide deck, no side plates. 80 mm is more than the longest
+#    root (64 mm) and three neighbour cells (3 x 20 mm). The body's centre of mass stays 0.069 m below
+#    the inclined section's centre (studies/tlivs.yaml).
+#    Why this length and no discharge flat: the bed moves at ~0.04-0.05 m/s, so a 0.3 m incline with a
+#    0.04 m flat end (the design before) left eta rising at the 7 s cap, where its seed-to-seed scatter
+#    is largest. On a flat section y alone does not convey (a horizontal harmonic motion moves nothing
+#    forward without a throw): with a short flat discharge end, the roots that y brings down the incline
+#    stop on it, which a 1.5 m deck's stream of roots behind them would push off. The flat feed end is
+#    kept: the charge lands on it and the crest, as on the prototype.
 #  * ginseng: 24 multi-sphere tapered roots ([TLIVS]'s multi-ball model; its Table 7 is missing): a
 #    straight tap root, head radius 9 mm and tip radius 3 mm at the mean length of 50 mm ([TLIVS]:
 #    "the average length of ginseng is 50 mm"), 10 overlapping spheres (pipeline/templates.py
 #    tapered_root), 6.4 g at 1050 kg/m^3. Lengths normal 50 +- 7 mm truncated to 36-64 mm ([TLIVS]:
 #    normal size distribution), in 5 size classes, each root scaled geometrically with its length.
-#    0.16 kg; eta moves in steps of ~1/24, and its seed-to-seed scatter (+-0.13) is about the
-#    binomial scatter of 24 roots.
+#    0.16 kg; eta moves in steps of ~1/24.
 #  * CCF: coarse-grained, 3 mm spheres ([TLIVS] used 1 mm) -- still below the 5 mm aperture so they
 #    can pass; 800 of them (2.8 g), a thin layer among the roots. 1 mm spheres would need ~30x more
 #    particles and a 3x smaller step.
@@ -26,19 +29,19 @@
 #    for agricultural DEM (Horabik & Molenda 2016, Biosyst. Eng. 147:206): overlaps stay small and
 #    bulk flow changes little, while the Rayleigh step grows ~ G^-1/2.
 #  * an initial charge dropped from a feed box over the feed section and the crest (the paper: the
-#    mixture falls by gravity); each run until 90 % of the ginseng has left the top deck, at most
-#    7 s; report.eta_at gives every run's eta at 6 s.
+#    mixture falls by gravity). About a quarter of the roots that land on the incline roll off its
+#    end even on the still deck: the still deck's eta is that share, and every DOF is compared with
+#    it, run by run (the runs of one seed share their charge). Each run until all the ginseng has
+#    left the top deck, at most 9 s; report.eta_at gives every run's eta at 9 s.
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
 #    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
 #    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
 #    what an x motion WOULD do, add an `imposed:` what-if, e.g. imposed: {x: {amplitude: 2.0e-4}}.
 #  * no adhesion by default: `adhesion: true` adds JKR between ginseng and CCF (5 J/m^2, assumed;
-#    materials file). It changes the CCF's screening more than any DOF does (coupled CCF removal
-#    0.92 -> 0.13, eta at 6 s 0.44 -> 0.79: docs/studies/tlivs.md), so its surface energy needs a
-#    calibration first.
-#  * seeds: `--seeds 1,2,3` repeats every run with other charges; the differences from the still deck
-#    are then tested pair by pair (paired t, Holm). Three seeds do not resolve eta's differences
-#    (docs/studies/tlivs.md); six do for y and the coupled motion.
+#    materials file). It changes the CCF's screening more than any DOF does (docs/studies/tlivs.md),
+#    so its surface energy needs a calibration first.
+#  * seeds: three (`seeds:` below; `--seeds` overrides): the differences from the still deck are
+#    tested pair by pair (paired t, Holm over the four DOFs; docs/studies/tlivs.md has the result).
 #
 # TLIVS: the two-layer inclined vibrating screen of a ginseng harvester
 # ([TLIVS], docs/references.md). Stage 1 (rigid body on springs). Tables 1-4 of the paper (physical
