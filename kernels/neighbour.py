@@ -269,7 +269,8 @@ class CellGrid:
                 for k in range(self.start[b] + 1, self.start[b + 1]):
                     v = self.spheres[k]
                     q = k
-                    while q > self.start[b] and self.spheres[q - 1] > v:
+                    # both operands are evaluated (no short circuit): keep the index in range
+                    while q > self.start[b] and self.spheres[ti.max(q - 1, 0)] > v:
                         self.spheres[q] = self.spheres[q - 1]
                         q -= 1
                     self.spheres[q] = v

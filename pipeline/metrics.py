@@ -18,6 +18,8 @@ x across the deck, y down the deck (feed -> discharge), z up, gravity -z.
     A frame lists every particle that is in the simulation at that time.  A particle is
     removed from the simulation at its ``discharged`` or ``left_domain`` event and appears in
     no later frame.  After ``passed_deck`` it may stay (riding on the lower deck) or be removed.
+    A frame with no particle left has no rows: a run whose run.json says it stopped with its
+    top deck empty (``stop_reason``) ends at its ``duration``, the time of that last frame.
 
 ``particle_info.parquet`` — one row per particle ever created (ids unique)
     ``id`` int, ``species`` str (``"ginseng"``, ``"ccf"``, ...), ``mass`` [kg] > 0,
