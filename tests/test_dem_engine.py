@@ -195,10 +195,11 @@ def test_two_level_list_matches_brute_force(taichi, period):
 
 def cloud_lists(parallel, period=0.0):
     """A bidisperse cloud of 630 spheres (600 of 1.5 mm, 30 of 9 mm; 40 of them dead, indices
-    shuffled) listed by an Engine on the current backend: (grid starts, grid spheres, fine
-    starts, fine spheres, offsets, list entries) as arrays."""
+    shuffled) listed by an Engine on the current backend (``parallel``: the list build's path,
+    None = the backend's default): (grid starts, grid spheres, fine starts, fine spheres,
+    offsets, list entries) as arrays."""
     from kernels.engine import Engine
-    from kernels.neighbour import two_level_split
+    from kernels.neighbour import parallel_scans_default, two_level_split
 
     rng = np.random.default_rng(3)
     n_s, n_l = 600, 30
@@ -211,7 +212,8 @@ def cloud_lists(parallel, period=0.0):
     eng = Engine(n, lo=[-0.07, -0.05, -0.01], hi=[0.07, 0.05, 0.07], max_radius=rad.max(),
                  skin=0.002, period_x=period or None,
                  small_radius=two_level_split(rad, 0.002, rad.max()), parallel_scans=parallel)
-    assert eng.nb.two_level and eng.nb.grid.parallel == parallel
+    assert eng.nb.two_level
+    assert eng.nb.grid.parallel == (parallel_scans_default() if parallel is None else parallel)
     eng.state.set_pair_table(*([np.zeros((1, 1))] * 5))
     eng.set_particles(pos=pos[order], vel=np.zeros((n, 3)), omega=np.zeros((n, 3)),
                       radius=rad[order], inv_mass=np.ones(n), inv_inertia=np.ones(n),
