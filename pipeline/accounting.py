@@ -23,7 +23,10 @@ left_domain decides the particle's outcome (pipeline/metrics.py). A particle tha
 discharged (from any deck) or left the domain is removed at once (`pipeline.dem.Simulation.remove`:
 its spheres get ``alive = 0``, a clump leaves the body arrays, a fibre's bonds are cut), so it
 costs nothing (no contacts, no integration) and appears in no later frame. A particle that passed the top deck stays (riding on the deck
-below) until it leaves over that deck's end.
+below) until it leaves over that deck's end. A particle that passed the LOWEST deck is removed
+at once as well: nothing below it can touch it again, and its outcome is decided, so its fall to
+the domain floor (the fastest motion in the run, which would set the pace of the neighbour-list
+builds) is not simulated: it gets its left_domain event at the same check.
 
 On a periodic deck width (``deck.periodic_width``) nothing leaves across x: the plates have no
 side edges (``half_wid`` = inf in `PlateBox.below`) and the domain box has no x limits, so a
@@ -159,16 +162,18 @@ class Detector:
                 self._event(ids[j], "passed_deck", k, t, pos_lab[j])
                 self.level[ids[j]] = k + 1
         level = self.level[ids]
-        left = live & ((np.asarray(alive) == 0) | np.any(p_d < self.geom.lo, axis=1)
-                       | np.any(p_d > self.geom.hi, axis=1))
-        end_y = np.append(np.asarray(self.geom.discharge_y, float), np.inf)   # none below the last deck
-        discharged = live & ~left & (p_d[:, 1] > end_y[level])
-        for j in np.flatnonzero(left | discharged):
+        # passed the lowest deck: nothing below it (a run without decks has no "below")
+        through = live & (level == len(self.geom.decks)) & (len(self.geom.decks) > 0)
+        left = live & ~through & ((np.asarray(alive) == 0) | np.any(p_d < self.geom.lo, axis=1)
+                                  | np.any(p_d > self.geom.hi, axis=1))
+        end_y = np.asarray(self.geom.discharge_y, float)
+        discharged = live & ~left & ~through & (p_d[:, 1] > end_y[np.minimum(level, len(end_y) - 1)])
+        for j in np.flatnonzero(left | discharged | through):
             pid = int(ids[j])
-            if left[j]:
-                self._event(pid, "left_domain", -1, t, pos_lab[j])
-            else:
+            if discharged[j]:
                 self._event(pid, "discharged", int(level[j]), t, pos_lab[j])
+            else:
+                self._event(pid, "left_domain", -1, t, pos_lab[j])
             self.gone[pid] = True
             remove.append(pid)
         return np.array(remove, np.int64)

@@ -329,6 +329,9 @@ class Simulation:
         Most clumps alive at once and most fibre bonds (default: the scenario's counts).
     regions : sequence of (3,) points or None
         Extra points the neighbour grid must cover (e.g. the corners of a feed box).
+    motion_margin : float or None
+        Room [m] left around the deck for its motion (default: the sum of the scenario motion's
+        translation amplitudes). Runs given the same margin share one grid.
 
     Attributes
     ----------
@@ -352,7 +355,7 @@ class Simulation:
     """
 
     def __init__(self, sc: Scenario, capacity=None, pair_capacity=None, body_capacity=None,
-                 bond_capacity=None, regions=None, radii=None):
+                 bond_capacity=None, regions=None, radii=None, motion_margin=None):
         from kernels.contact import damping_beta, effective_moduli
         from kernels.engine import Engine
         from kernels.neighbour import two_level_split
@@ -369,6 +372,7 @@ class Simulation:
         self.dt = self.step_info.dt
         P = sc.particles
         self.regions = list(regions or [])
+        self.motion_margin = motion_margin
         _, all_r, _, _ = scenario_spheres(sc)
         r_max, skin = grid_sizes(sc)
         lo, hi = self._domain(r_max)
@@ -436,7 +440,9 @@ class Simulation:
             pts.append(plate_corners(self.plates))
         pts = np.vstack(pts)
         margin = 4.0 * r_max
-        if self.sc.deck is not None and self.sc.deck.motion is not None:
+        if self.motion_margin is not None:
+            margin += self.motion_margin
+        elif self.sc.deck is not None and self.sc.deck.motion is not None:
             margin += float(np.sum(np.abs(self.sc.deck.motion.amplitude[:, :3])))
         lo = pts.min(axis=0) - margin
         hi = pts.max(axis=0) + margin

@@ -28,7 +28,8 @@ x across the deck, y down the deck (feed -> discharge), z up, gravity -z.
 ``events.parquet`` — one row per event, at most one row per (id, event, deck)
     ``id`` int, ``event`` str, one of ``passed_deck`` (its centre crossed below deck ``deck``
     through an aperture), ``discharged`` (left over the discharge end of deck ``deck``),
-    ``left_domain`` (anywhere else: over a side plate, back over the feed end, ...);
+    ``left_domain`` (anywhere else: over a side plate, back over the feed end, ...; and
+    through the lowest deck, at the check of its ``passed_deck``: nothing below it is simulated);
     ``deck`` int (0 = top deck, 1 = the one below, ...; -1 for ``left_domain``);
     ``time`` [s] (>= the particle's feed_time); ``x, y, z`` [m] where it happened.
 
@@ -582,7 +583,11 @@ def classify(info: pd.DataFrame, events: pd.DataFrame, present_ids, t_end: float
     terminal = ev[((ev["event"] == "passed_deck") & (ev["deck"] == 0))
                   | ((ev["event"] == "discharged") & (ev["deck"] == 0))
                   | (ev["event"] == "left_domain")]
-    first = terminal.sort_values(["time", "event"]).drop_duplicates("id", keep="first").set_index("id")
+    # at one check time, passing or discharge decides before left_domain (a particle through the
+    # lowest deck gets both at once: pipeline.accounting)
+    rank = terminal["event"].map({"passed_deck": 0, "discharged": 1, "left_domain": 2})
+    first = (terminal.assign(_rank=rank).sort_values(["time", "_rank"], kind="stable")
+             .drop_duplicates("id", keep="first").drop(columns="_rank").set_index("id"))
     present = pd.Index(np.asarray(present_ids)).unique()
 
     stray = present.difference(fed.index)

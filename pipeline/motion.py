@@ -5,6 +5,11 @@ of the body's centre (``centre``, in the deck frame in which the DEM works).  Pu
 functions of time: position, velocity and acceleration of q and of any body point
 (u + θ × l, small rotations, docs/conventions.md).  ``only(...)`` keeps selected DOFs, which is how
 a per-DOF DEM run is driven by one DOF's motion alone.
+
+A drive may start late (``start``, ``ramp``): the deck is still until ``start`` and its motion
+then grows over ``ramp`` seconds by the envelope e(t) = (1 - cos(π (t - start) / ramp)) / 2, so
+that the deck's position and velocity stay continuous (a screen started under load with its
+charge at rest; the motor's run-up through the suspension's modes is not modelled).
 """
 
 from __future__ import annotations
@@ -28,6 +33,9 @@ class DeckMotion:
     phase_rad : (n, 6) [rad]
     centre : (3,) [m] position of the body's centre of mass (the rotation centre)
     active : (6,) bool, the DOFs that move
+    start : [s] the deck is still before this time (default 0)
+    ramp : [s] duration of the envelope that brings the motion to full amplitude after
+        ``start`` (default 0: full amplitude at once; a late start needs ramp > 0)
     """
 
     frequency_hz: np.ndarray
@@ -35,6 +43,8 @@ class DeckMotion:
     phase_rad: np.ndarray
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     active: np.ndarray = field(default_factory=lambda: np.ones(6, bool))
+    start: float = 0.0
+    ramp: float = 0.0
 
     # ------------------------------------------------------------------ builders
     @classmethod
@@ -82,8 +92,44 @@ class DeckMotion:
         """True when no active DOF has a non-zero amplitude (the deck never moves)."""
         return not np.any(self.amplitude[:, self.active] != 0.0)
 
+    def starting(self, start: float, ramp: float) -> "DeckMotion":
+        """The same motion, still before ``start`` [s], brought to full amplitude over ``ramp`` [s]."""
+        if start < 0 or ramp < 0 or (start > 0 and ramp == 0):
+            raise ValueError(f"a drive starting at {start:g} s needs start >= 0 and ramp > 0 (got {ramp:g} s)")
+        return replace(self, start=float(start), ramp=float(ramp))
+
+    @property
+    def steady(self) -> "DeckMotion":
+        """The motion without its late start: the steady state at every time."""
+        return replace(self, start=0.0, ramp=0.0)
+
     # ------------------------------------------------------------------ evaluation
+    def _envelope(self, t: np.ndarray) -> tuple:
+        """e(t) and its first two time derivatives [1, 1/s, 1/s²] of the late start."""
+        tau = np.clip((t - self.start) / self.ramp, 0.0, 1.0)
+        inside = (t > self.start) & (t < self.start + self.ramp)
+        k = np.pi / self.ramp
+        e = 0.5 * (1.0 - np.cos(np.pi * tau))
+        de = np.where(inside, 0.5 * k * np.sin(np.pi * tau), 0.0)
+        dde = np.where(inside, 0.5 * k * k * np.cos(np.pi * tau), 0.0)
+        return e, de, dde
+
     def _series(self, t, derivative: int) -> np.ndarray:
+        h = self._harmonic(t, derivative)
+        if self.ramp == 0.0:
+            return h
+        t = np.asarray(t, float)
+        e, de, dde = (v[..., None] for v in self._envelope(t))
+        if derivative == 0:
+            q = e * h
+        elif derivative == 1:
+            q = e * h + de * self._harmonic(t, 0)
+        else:
+            q = e * h + 2.0 * de * self._harmonic(t, 1) + dde * self._harmonic(t, 0)
+        # exactly +0.0 before the start: the deck stands as still as a deck without motion
+        return np.where(t[..., None] > self.start, q, 0.0)
+
+    def _harmonic(self, t, derivative: int) -> np.ndarray:
         t = np.asarray(t, float)
         omega = 2 * np.pi * self.frequency_hz                           # (n,)
         arg = np.multiply.outer(t, omega)[..., None] + self.phase_rad   # (..., n, 6)
@@ -141,11 +187,12 @@ class DeckMotion:
 
     def peak_acceleration(self, points, samples: int = 4096) -> np.ndarray:
         """Largest magnitude of the acceleration [m/s²] of each body point (k, 3) [m] over one
-        common period, (k,), sampled at ``samples`` instants (relative error below 1e-6)."""
+        common period of the steady state, (k,), sampled at ``samples`` instants (relative error
+        below 1e-6)."""
         if len(self.frequency_hz) == 0:
             return np.zeros(len(np.atleast_2d(points)))
         t = np.arange(samples) * (self.period / samples)
-        a = self.point_acceleration(np.atleast_2d(points), t)          # (samples, k, 3)
+        a = self.steady.point_acceleration(np.atleast_2d(points), t)   # (samples, k, 3)
         return np.linalg.norm(a, axis=-1).max(axis=0)
 
     @property

@@ -47,6 +47,8 @@ deck.periodic_width         true: the deck is periodic across its width, x in [-
                             side_walls, with an aperture pitch that does not divide the width a
                             whole number of times, and with ry or rz motion (default false)
 deck.motion.centre          rotation centre of the deck motion [m] (default [0, 0, 0])
+deck.motion.start, .ramp    the deck is still until start [s], then its motion grows to full
+                            amplitude over ramp [s] (pipeline.motion.DeckMotion; default 0, 0)
 particles[k] generator      {generate: random_box, count, material, radius (or [r_min, r_max]),
                             box_min: [3], box_max: [3], seed, velocity}: random non-overlapping
                             spheres drawn with numpy default_rng(seed)
@@ -404,13 +406,19 @@ def parse_deck(data) -> Deck | None:
         m = data["motion"]
         if not isinstance(m, dict):
             raise ConfigError("deck.motion", "must be null or {harmonics: [...], centre: [3]}")
-        check_keys(m, {"harmonics", "centre"}, "deck.motion")
+        check_keys(m, {"harmonics", "centre", "start", "ramp"}, "deck.motion")
         centre = as_vector(m.get("centre", [0.0, 0.0, 0.0]), "deck.motion.centre")
         harm = m.get("harmonics")
         if not isinstance(harm, list):
             raise ConfigError("deck.motion.harmonics", "must be a list of {dof, amplitude, "
                               "frequency_hz, phase_rad}")
         motion = DeckMotion.from_harmonics(harm, centre=centre, where="deck.motion.harmonics")
+        start = as_float(m.get("start", 0.0), "deck.motion.start", nonnegative=True)
+        ramp = as_float(m.get("ramp", 0.0), "deck.motion.ramp", nonnegative=True)
+        if start > 0 and ramp == 0:
+            raise ConfigError("deck.motion.ramp", "must be > 0 when the motion starts late "
+                              "(a deck that jumps to full amplitude jumps in position)")
+        motion = motion.starting(start, ramp)
     side = _bool(data.get("side_walls", False), "deck.side_walls")
     ends = data.get("end_walls", "none")
     if ends is None or ends is False:

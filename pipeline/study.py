@@ -186,6 +186,12 @@ Stage 2 (DEM) keys of a study
       until: {product_fraction: 0.9}  # optional: stop a run before duration, the longest it may
                                     # last (pipeline/stop_rule.py: share of the product off the
                                     # top deck; steady state of a continuous feed; empty deck)
+      drive_start: 2.0              # optional [s]: the deck stands still until then, so that the
+      drive_ramp: 0.1               # charge lands and comes to rest first, and every run of a seed
+                                    # starts its drive from the same bed (the runs share one
+                                    # neighbour grid, so they are bit for bit alike until then);
+                                    # the motion grows to full amplitude over drive_ramp [s]
+                                    # (default 0.1 s with a drive_start; pipeline.motion)
     report:                         # optional: the separation stage 3 measures
       product: ginseng              # species that should ride over the deck (eta is its recovery)
       fines: ccf                    # species that should pass the apertures
@@ -243,7 +249,7 @@ __doc__ += STAGE2_DOC
 RUN_NAMES = DOF_NAMES + ("coupled",)
 # a study's dem: keys beyond a scenario's (pipeline.scenario.parse_dem); ``until`` (a stop rule,
 # a mapping {product_fraction, window, tolerance}) is read by run_dem
-_DEM_EXTRA = {"check_interval", "checkpoint_interval", "threads", "until"}
+_DEM_EXTRA = {"check_interval", "checkpoint_interval", "threads", "until", "drive_start", "drive_ramp"}
 
 
 SHAPE_KINDS = ("root", "fibre")
@@ -301,6 +307,8 @@ class Stage2Spec:
     eta_at: float | None = None   # report.eta_at [s]
     matched: bool = False         # imposed: matched -- add the matched-intensity what-if runs
     compare: tuple | None = None  # report.compare: measures of the differences table (None: default)
+    drive_start: float = 0.0      # [s] dem.drive_start: every run's deck is still until then
+    drive_ramp: float = 0.0       # [s] dem.drive_ramp: envelope to full amplitude after drive_start
 
 
 def parse_report(data, species_names, key: str = "report") -> tuple[str, str, float | None, tuple | None]:
@@ -464,6 +472,15 @@ def parse_stage2(config: dict, base: str | Path = ".") -> Stage2Spec:
     ckpt = as_float(extras.get("checkpoint_interval", settings.duration / 4), "dem.checkpoint_interval",
                     positive=True)
     threads = _int(extras.get("threads", 1), "dem.threads", 1)
+    drive_start = as_float(extras.get("drive_start", 0.0), "dem.drive_start", nonnegative=True)
+    drive_ramp = as_float(extras.get("drive_ramp", 0.1 if drive_start > 0 else 0.0), "dem.drive_ramp",
+                          nonnegative=True)
+    if drive_start > 0 and drive_ramp == 0:
+        raise ConfigError("dem.drive_ramp", "must be > 0 with a drive_start (a deck that jumps to "
+                          "full amplitude jumps in position)")
+    if drive_start + drive_ramp >= settings.duration:
+        raise ConfigError("dem.drive_start", f"the drive would reach full amplitude at "
+                          f"{drive_start + drive_ramp:g} s, not before dem.duration {settings.duration:g} s")
     if check > settings.output_interval:
         raise ConfigError("dem.check_interval", f"{check:g} s exceeds output_interval {settings.output_interval:g} s")
     if config.get("materials_file") is not None:
@@ -547,7 +564,8 @@ def parse_stage2(config: dict, base: str | Path = ".") -> Stage2Spec:
         raise ConfigError("report.eta_at", f"{eta_at:g} s is after dem.duration {settings.duration:g} s")
     return Stage2Spec(dem, check, ckpt, threads, materials, interactions, deck, com, bed,
                       Feed(bmin, bmax, seed, vel, species, rate, interval), tuple(runs), seeds,
-                      imposed, until, product, fines, eta_at, matched, compare)
+                      imposed, until, product, fines, eta_at, matched, compare,
+                      drive_start=drive_start, drive_ramp=drive_ramp)
 
 
 MATCHED = "_matched"   # suffix of a matched-intensity what-if run: "<dof>_matched"
@@ -655,6 +673,18 @@ def run_motion(stage1_motion: DeckMotion, run: str, centre, imposed: dict | None
     return replace(m, centre=np.asarray(centre, float))
 
 
+def shared_grid_margin(spec: Stage2Spec, stage1_motion: DeckMotion) -> float | None:
+    """With a ``drive_start``, the room [m] every run of the study leaves around the deck for
+    its motion: the largest of the runs' translation amplitudes (what `pipeline.dem.Simulation`
+    adds for its own motion). One neighbour grid for all runs makes their charges settle bit for
+    bit alike before the drive starts. None without a drive_start (each run its own room)."""
+    if spec.drive_start <= 0:
+        return None
+    names = RUN_NAMES + tuple(spec.imposed)
+    return max(float(np.sum(np.abs(run_motion(stage1_motion, r, spec.centre_of_mass,
+                                              spec.imposed).amplitude[:, :3]))) for r in names)
+
+
 def check_periodic_runs(spec: Stage2Spec, stage1_motion: DeckMotion, runs) -> None:
     """On a periodic deck width, refuse (ConfigError naming the run and the DOF) any of ``runs``
     whose deck motion has ry or rz (`pipeline.scenario.periodic_motion`), before anything runs.
@@ -682,14 +712,18 @@ def drive_label(stage1_motion: DeckMotion, run: str, imposed: dict | None = None
 
 
 def motion_to_dict(m: DeckMotion) -> dict:
-    return {"frequency_hz": m.frequency_hz.tolist(), "amplitude": m.amplitude.tolist(),
-            "phase_rad": m.phase_rad.tolist(), "centre": m.centre.tolist(), "active": m.active.tolist()}
+    """run.json ``motion``; ``start`` and ``ramp`` only for a drive that starts late or ramps up."""
+    d = {"frequency_hz": m.frequency_hz.tolist(), "amplitude": m.amplitude.tolist(),
+         "phase_rad": m.phase_rad.tolist(), "centre": m.centre.tolist(), "active": m.active.tolist()}
+    if m.start > 0 or m.ramp > 0:
+        d.update(start=m.start, ramp=m.ramp)
+    return d
 
 
 def motion_from_dict(d: dict) -> DeckMotion:
     return DeckMotion(np.array(d["frequency_hz"], float), np.array(d["amplitude"], float).reshape(-1, 6),
                       np.array(d["phase_rad"], float).reshape(-1, 6), np.array(d["centre"], float),
-                      np.array(d["active"], bool))
+                      np.array(d["active"], bool), float(d.get("start", 0.0)), float(d.get("ramp", 0.0)))
 
 
 @dataclass(frozen=True)
@@ -911,10 +945,11 @@ def build_scenario(spec: Stage2Spec, motion: DeckMotion | None, seed: int, plan:
     return sc, feed_info(plan)
 
 
-def feed_simulation(sc, plan: FeedPlan, feed: Feed):
+def feed_simulation(sc, plan: FeedPlan, feed: Feed, motion_margin: float | None = None):
     """The `pipeline.dem.Simulation` of a run's scenario, with room for the whole feed plan:
-    its spheres, clumps and fibre bonds, the feed box as a region of the domain, and every
-    sphere's radius for the neighbour grids."""
+    its spheres, clumps and fibre bonds, the feed box as a region of the domain, every
+    sphere's radius for the neighbour grids, and ``motion_margin`` [m] of room for the deck's
+    motion (default: the scenario's own)."""
     from pipeline.dem import Simulation
 
     members = plan_members(plan)
@@ -923,7 +958,7 @@ def feed_simulation(sc, plan: FeedPlan, feed: Feed):
                             for t, r in zip(plan.template, plan.radius)])
     return Simulation(sc, capacity=int(members.sum()), body_capacity=int(np.sum(kinds != "sphere")),
                       bond_capacity=int(np.sum((members - 1)[kinds == "fibre"])),
-                      regions=[feed.box_min, feed.box_max], radii=radii)
+                      regions=[feed.box_min, feed.box_max], radii=radii, motion_margin=motion_margin)
 
 
 def plan_members(plan: FeedPlan) -> np.ndarray:
@@ -987,7 +1022,7 @@ SEGMENTS = ".frames"
 
 def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int | None = None,
             progress: bool = True, stop_after: float | None = None, drive: str = "stage 1",
-            arch: str = "cpu", vtk: bool = False) -> dict:
+            arch: str = "cpu", vtk: bool = False, grid_margin: float | None = None) -> dict:
     """One DEM run of a study into ``folder`` (an executor job; see pipeline/executor.py).
 
     Writes the run-folder format of pipeline/metrics.py: particles.parquet, particle_info.parquet,
@@ -1007,6 +1042,8 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     arch : Taichi backend (cpu, gpu, cuda, vulkan; kernels.init_taichi)
     vtk : also write ``folder/vtk/particles_<frame>.vtk`` at every output frame (ParaView)
     stop_after : simulated time [s] after which to checkpoint and stop (tests of resuming)
+    grid_margin : room [m] for the deck's motion in the neighbour grid's domain, shared by the
+        runs of a study with a drive_start (`shared_grid_margin`); None: this run's own motion
 
     Returns
     -------
@@ -1042,10 +1079,12 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     plan = plan_feed(spec.feed, spec.materials, seed)
     sc, info = build_scenario(spec, m, seed, plan)
     check_scenario(sc)
-    key = hashlib.sha256(json.dumps({"study": text, "run": run, "seed": seed, "motion": motion},
-                                    sort_keys=True).encode()).hexdigest()
+    ident = {"study": text, "run": run, "seed": seed, "motion": motion}
+    if grid_margin is not None:
+        ident["grid_margin"] = grid_margin
+    key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
     init_taichi(arch=arch, threads=threads or spec.threads)
-    sim = feed_simulation(sc, plan, spec.feed)
+    sim = feed_simulation(sc, plan, spec.feed, grid_margin)
     n_spheres = int(plan_members(plan).sum())
     lo, hi = (np.array(v, float) for v in sim.domain)
     hi = hi + np.array([0.0, 0.0, 1.0])   # nothing is "thrown out" upwards
@@ -1346,20 +1385,25 @@ def run_study(study: str | Path, out: str | Path, runs: str | None = None, resum
             log(f"stage 2: run {run}: DOF {run_dof(run)} alone, the {drive} what-if harmonic of amplitude "
                 f"{h['amplitude']:.4g} (stage 1: {a:.4g}) at {h['frequency_hz'] or stage1.motion.dominant_frequency_hz:.4g} Hz")
     (out / "runs" / STOP).unlink(missing_ok=True)
+    grid_margin = shared_grid_margin(spec, stage1.motion)
     jobs, shared, first = [], {}, {}   # shared: run name -> (job it copies, run)
     for name, run, seed in run_names(spec, selected):
         folder = out / "runs" / name
         if not resume and folder.exists():
             shutil.rmtree(folder)
         m = run_motion(stage1.motion, run, spec.centre_of_mass, spec.imposed)
+        if spec.drive_start > 0 and not m.is_still:
+            m = m.starting(spec.drive_start, spec.drive_ramp)
         same = (seed, json.dumps(motion_to_dict(m), sort_keys=True))   # still DOFs: one run per seed
         if same in first:
             shared[name] = (first[same], run)
             continue
         first[same] = name
-        jobs.append(Job(name, run_dem, folder, {"study": str(study), "run": run, "seed": seed,
-                                                 "motion": motion_to_dict(m), "threads": threads, "drive": drives[run],
-                                                 "arch": arch, "vtk": vtk}))
+        kwargs = {"study": str(study), "run": run, "seed": seed, "motion": motion_to_dict(m), "threads": threads,
+                  "drive": drives[run], "arch": arch, "vtk": vtk}
+        if grid_margin is not None:   # (absent otherwise: the job keys of studies without stay as they were)
+            kwargs["grid_margin"] = grid_margin
+        jobs.append(Job(name, run_dem, folder, kwargs))
     t1 = time.perf_counter()
     results = run_jobs(jobs, workers=workers, scheduler=scheduler, raise_on_failure=False,
                        log=lambda s: log(f"stage 2: {s}"))

@@ -18,7 +18,9 @@ All models scale inputs to [-1, 1] by the given bounds (MATLAB "mapminmax") and 
 output, so the hyperparameter defaults are scale-free. :func:`compare_surrogates` splits the data
 ([ZS2560]: 20 train / 7 test out of 27), fits all three, reports test errors and sets
 ``network_trusted = False`` when the network's test RMSE exceeds ``trust_factor`` times the best
-cross-check's, or its test RMSE exceeds ``max_nrmse`` times the test responses' spread.
+cross-check's, or its test RMSE exceeds ``max_nrmse`` times the test responses' spread. A network
+whose test RMSE is below ``NEGLIGIBLE_NRMSE`` (1 %) of that spread is trusted whatever the
+cross-checks reach: at that level "twice as large" compares optimiser luck, not fitness.
 """
 from __future__ import annotations
 
@@ -289,7 +291,7 @@ class SurrogateReport:
     errors : pandas.DataFrame, index = model names, columns "train rmse", "test rmse",
         "test max_abs", "test max_rel [-]", "test nrmse [-]" (response units unless marked)
     network_trusted : bool, False if network test rmse > trust_factor * best cross-check's, or
-        its test nrmse > max_nrmse
+        its test nrmse > max_nrmse; True whenever its test nrmse <= NEGLIGIBLE_NRMSE
     best_crosscheck : name of the cross-check with the lower test rmse
     train_idx, test_idx : index arrays of the split
     """
@@ -303,6 +305,9 @@ class SurrogateReport:
     max_nrmse: float = 0.3
 
 
+NEGLIGIBLE_NRMSE = 0.01   # a test NRMSE this small is trusted outright (module docstring)
+
+
 def assess_surrogates(models: dict, X, y, train_idx, test_idx, trust_factor: float = 2.0,
                       max_nrmse: float = 0.3) -> SurrogateReport:
     """Errors of already-fitted ``models`` ("network", "quadratic", "gp") on a split.
@@ -310,6 +315,7 @@ def assess_surrogates(models: dict, X, y, train_idx, test_idx, trust_factor: flo
     The network is trusted when its test RMSE is at most ``trust_factor`` times the best
     cross-check's AND its test NRMSE (RMSE / std of the test responses) is at most ``max_nrmse``:
     a network no better than predicting the mean is not trusted however bad the others are.
+    A test NRMSE at most `NEGLIGIBLE_NRMSE` is trusted in any case.
     """
     X = np.atleast_2d(np.asarray(X, float))
     y = np.asarray(y, float).ravel()
@@ -326,8 +332,9 @@ def assess_surrogates(models: dict, X, y, train_idx, test_idx, trust_factor: flo
     if len(te):
         best_cc = min((k for k in models if k != "network"), key=lambda k: errors.loc[k, "test rmse"])
         net = errors.loc["network"]
-        trusted = bool(net["test rmse"] <= trust_factor * errors.loc[best_cc, "test rmse"] + 1e-300
-                       and net["test nrmse [-]"] <= max_nrmse)
+        trusted = bool(net["test nrmse [-]"] <= NEGLIGIBLE_NRMSE
+                       or (net["test rmse"] <= trust_factor * errors.loc[best_cc, "test rmse"] + 1e-300
+                           and net["test nrmse [-]"] <= max_nrmse))
     else:
         best_cc, trusted = "gp", False
     return SurrogateReport(models, errors, trusted, best_cc, tr, te, trust_factor, max_nrmse)

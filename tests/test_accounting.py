@@ -69,6 +69,22 @@ def test_detector_events_removal_and_pose():
     assert len(det.events()) == n + 1 and det.events().iloc[-1].id == 3  # only 3 was still in
 
 
+def test_a_particle_through_the_lowest_deck_leaves_at_once():
+    """One deck: a sphere whose centre passed it is removed at that check with passed_deck(0) and
+    left_domain, not followed in its fall; one above the deck stays; a run's second deck keeps
+    what passed the first (the test above)."""
+    box0 = _incline()
+    geom = Geometry([box0], [0.2], (np.zeros(3), box0.rot[:, 2]), np.array([-1.0, -1.0, -0.5]),
+                    np.array([1.0, 1.0, 1.0]))
+    det = Detector(geom, 2)
+    still = (np.zeros(3), np.eye(3), np.zeros(3))
+    pos = np.array([[0, 0, -0.01], [0, 0, 0.01]], float)
+    gone = det.check(0.1, np.arange(2), pos, np.ones(2, int), still)
+    assert gone.tolist() == [0]
+    assert [(r.id, r.event, r.deck, r.time) for r in det.events().itertuples()] == [
+        (0, "passed_deck", 0, 0.1), (0, "left_domain", -1, 0.1)]
+
+
 def test_rotation_is_rodrigues():
     th = np.array([0.0, 0.0, math.pi / 2])
     assert np.allclose(rotation(th) @ [1, 0, 0], [0, 1, 0])

@@ -162,6 +162,17 @@ def test_unfed_particle_in_frame_fails():
         M.classify(info, ev, [1], 1.0)
 
 
+def test_passing_decides_before_leaving_at_the_same_check():
+    """A particle through the lowest deck gets passed_deck(0) and left_domain at one check time
+    (pipeline.accounting): its outcome is passed; one that only left is left."""
+    info = pd.DataFrame({"id": [0, 1], "species": ["ccf", "ccf"], "mass": [1e-3, 2e-3], "size": [3e-3, 3e-3],
+                         "feed_time": [0.0, 0.0]})
+    ev = pd.DataFrame({"id": [0, 0, 1], "event": ["passed_deck", "left_domain", "left_domain"], "deck": [0, -1, -1],
+                       "time": [0.2, 0.2, 0.3], "x": 0.0, "y": 0.0, "z": -0.01})
+    acc = M.classify(info, ev, [], 1.0)
+    assert acc.table.set_index("id")["outcome"].to_dict() == {0: "passed", 1: "left"}
+
+
 def test_passage_rate_by_hand(tmp_path):
     acc = M.account(M.load_run(accounting_case(tmp_path / "r")))
     rate = M.passage_rate(acc, 0.5)

@@ -32,6 +32,38 @@ def test_point_motion_is_small_rotation_about_centre():
     np.testing.assert_allclose(m.point_displacement(points, t)[1], q[:3], rtol=1e-14)  # the centre itself
 
 
+def test_a_late_start_is_still_then_smooth_then_the_steady_motion():
+    """A drive starting at 0.05 s over a 0.04 s ramp: exactly +0.0 before the start (the
+    deck stands like a deck without motion), the steady motion after the ramp, and in between
+    velocity and acceleration the derivatives of the displacement (finite differences)."""
+    steady = sample_motion()
+    m = steady.starting(0.05, 0.04)
+    before = np.linspace(0.0, 0.05, 6)
+    for f in (m.displacement, m.velocity, m.acceleration):
+        q = f(before)
+        assert np.all(q == 0.0) and not np.any(np.signbit(q))
+    after = np.linspace(0.09, 0.3, 9)
+    np.testing.assert_array_equal(m.displacement(after), steady.displacement(after))
+    np.testing.assert_array_equal(m.velocity(after), steady.velocity(after))
+    t = np.linspace(0.051, 0.089, 9)   # inside the ramp
+    h = 1e-7
+    np.testing.assert_allclose(m.velocity(t), (m.displacement(t + h) - m.displacement(t - h)) / (2 * h),
+                               rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(m.acceleration(t), (m.velocity(t + h) - m.velocity(t - h)) / (2 * h),
+                               rtol=1e-5, atol=1e-6)
+    # position and velocity continuous at both ends of the ramp: across 2 ns they change by
+    # less than 2 ns x (velocity < 1 m/s, acceleration < 50 m/s^2)
+    for edge in (0.05, 0.09):
+        for f in (m.displacement, m.velocity):
+            np.testing.assert_allclose(f(edge - 1e-9), f(edge + 1e-9), atol=1e-7)
+    # the envelope halves the motion half-way through the ramp
+    np.testing.assert_allclose(m.displacement(0.07), 0.5 * steady.displacement(0.07), rtol=1e-12)
+    np.testing.assert_array_equal(m.peak_acceleration(np.zeros((1, 3))),
+                                  steady.peak_acceleration(np.zeros((1, 3))))
+    with pytest.raises(ValueError, match="ramp > 0"):
+        steady.starting(0.05, 0.0)
+
+
 def test_only_freezes_other_dofs():
     m = sample_motion().only("z", "rx")
     q = m.displacement(np.linspace(0, 0.1, 11))

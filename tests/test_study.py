@@ -51,6 +51,9 @@ BAD = [
     (lambda c: c.pop("exciters"), "exciters: missing: the DEM runs need a deck driven"),
     (lambda c: c["dem"].__setitem__("durration", 1.0), "dem.durration: unknown key; did you mean 'duration'?"),
     (lambda c: c["dem"].__setitem__("until", 0.5), "dem.until: must be a mapping"),
+    (lambda c: c["dem"].update(drive_start=0.05, drive_ramp=0.0), "dem.drive_ramp: must be > 0 with a drive_start"),
+    (lambda c: c["dem"].update(drive_start=0.12, drive_ramp=0.04), "dem.drive_start: the drive would reach full "
+     "amplitude at 0.16 s, not before dem.duration 0.15 s"),
     (lambda c: c["deck"].__setitem__("widht", 0.1), "deck.widht: unknown key; did you mean 'width'?"),
     (lambda c: c["feed"].__setitem__("sead", 1), "feed.sead: unknown key; did you mean 'seed'?"),
     (lambda c: c["feed"]["species"][1].__setitem__("cont", 4), "feed.species[1].cont: unknown key; did you mean 'count'?"),
@@ -329,6 +332,35 @@ def test_still_dofs_share_one_still_deck_run(tmp_path):
     t = res["table"].set_index("run")
     assert t.loc["ry", "dof"] == "ry" and t.loc["ry", "fines_removal [-]"] == t.loc["x", "fines_removal [-]"]
     assert t.loc["ry", "shared_with"] == "x" and t.loc["x", "shared_with"] == ""   # a copy, not a sample
+
+
+def test_runs_with_a_drive_start_share_their_charge_bit_for_bit(tmp_path):
+    """dem.drive_start: the still deck (x) and a driven run (z) of one seed are the same run, bit
+    for bit, until the drive starts (one neighbour grid for both); then z's deck moves and the
+    runs part. (Each run with its own room for its motion would not be alike: on the quick
+    study's bed the still deck's run with its own grid and with the shared one part within 0.2 s.)"""
+    import pandas as pd
+
+    from pipeline import study as S
+
+    cfg = tiny_config(duration=0.06, drive_start=0.03, drive_ramp=0.01, checkpoint_interval=0.03)
+    cfg["runs"] = ["x", "z"]
+    path = tmp_path / "start.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    S.run_study(path, tmp_path / "o", workers=0, figures=False, log=lambda s: None)
+    runs = tmp_path / "o" / "runs"
+    meta = json.loads((runs / "z" / "run.json").read_text())
+    assert meta["motion"]["start"] == 0.03 and meta["motion"]["ramp"] == 0.01
+    assert "start" not in json.loads((runs / "x" / "run.json").read_text())["motion"]   # a still deck
+    x, z = (pd.read_parquet(runs / n / "particles.parquet") for n in ("x", "z"))
+    before = 0.03 + 1e-9
+    pd.testing.assert_frame_equal(x[x["time"] <= before].reset_index(drop=True),
+                                  z[z["time"] <= before].reset_index(drop=True), check_exact=True)
+    last = x["time"].max()
+    assert not np.array_equal(x[x["time"] == last][["z"]].to_numpy(), z[z["time"] == last][["z"]].to_numpy())
+    ev = {n: pd.read_parquet(runs / n / "events.parquet") for n in ("x", "z")}
+    pd.testing.assert_frame_equal(ev["x"][ev["x"]["time"] <= before].reset_index(drop=True),
+                                  ev["z"][ev["z"]["time"] <= before].reset_index(drop=True), check_exact=True)
 
 
 def test_adhesion_is_an_option():

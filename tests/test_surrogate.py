@@ -94,10 +94,38 @@ def test_trust_flag_when_network_is_starved():
     rep = compare_surrogates(X, y, np.zeros(12), np.ones(12), seed=0, restarts=2)
     assert rep.errors.loc["quadratic", "test rmse"] < 1e-3
     assert not rep.network_trusted
-    # On the smooth 2-D function with enough data the network is trusted.
+    # On the smooth 2-D function with enough data the network is trusted (its test error is
+    # below 1 % of the responses' spread, whether or not the GP does better still).
     X2 = sample(60, 8)
     rep2 = compare_surrogates(X2, smooth(X2), LO, HI, hidden=8, reg=1e-5, restarts=3)
+    assert rep2.errors.loc["network", "test nrmse [-]"] < 0.01
     assert rep2.network_trusted, rep2.errors
+
+
+def test_trust_rule_relative_and_negligible():
+    """assess_surrogates on fixed predictions: 1.5x the best cross-check's error and NRMSE 0.15:
+    trusted; 3x: not; 3x but NRMSE 0.005: trusted (negligible); NRMSE 0.5: never."""
+    from pipeline.surrogate import assess_surrogates
+
+    class Fixed:
+        def __init__(self, err):
+            self.err = err
+
+        def predict(self, X):
+            return np.asarray(X, float)[:, 0] + self.err * np.where(np.arange(len(X)) % 2, 1.0, -1.0)
+
+    X = np.linspace(0.0, 1.0, 40)[:, None]
+    y = X[:, 0]
+    sd = float(np.std(y[20:]))
+    tr, te = np.arange(20), np.arange(20, 40)
+
+    def trusted(net, best):
+        models = {"network": Fixed(net * sd), "quadratic": Fixed(best * sd), "gp": Fixed(10 * best * sd)}
+        return assess_surrogates(models, X, y, tr, te).network_trusted
+
+    assert trusted(0.15, 0.1) and not trusted(0.3, 0.1)
+    assert trusted(0.005, 0.001) and not trusted(0.02, 0.005)
+    assert not trusted(0.5, 0.4)
 
 
 def test_gp_ard_finds_the_irrelevant_input():
