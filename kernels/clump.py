@@ -271,6 +271,16 @@ def integrate_clumps(cf: ti.template(), pos: ti.template(), vel: ti.template(), 
 
 
 @ti.kernel
+def clump_rows(cf: ti.template(), out: ti.types.ndarray()):
+    """(count, 9) rows X, V, omega of the clumps, in one launch (output and checks)."""
+    for b in range(cf.count[None]):
+        for c in ti.static(range(3)):
+            out[b, c] = cf.X[b][c]
+            out[b, 3 + c] = cf.V[b][c]
+            out[b, 6 + c] = cf.omega[b][c]
+
+
+@ti.kernel
 def scatter_clumps(cf: ti.template(), pos: ti.template(), vel: ti.template(), omega: ti.template()):
     """Place every clump's members from the body state (initialisation, after a restart)."""
     for b in range(cf.count[None]):

@@ -417,11 +417,6 @@ class Neighbours:
 
     # ----------------------------------------------------------------- kernels
     @ti.kernel
-    def _identity_perm(self, n: ti.i32):
-        for i in range(n):
-            self.perm[i] = i
-
-    @ti.kernel
     def _cell_order_perm(self, n: ti.i32):
         # new sphere k is old sphere perm[k]: the k-th in cell order (the caller permutes, re-bins)
         for k in range(n):
@@ -499,7 +494,10 @@ class Neighbours:
     @ti.kernel
     def _count(self, n: ti.i32, pair_capacity: ti.i32, nbr: ti.template(), hist: ti.template(),
                old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template(),
-               two_level: ti.template()) -> ti.i32:
+               two_level: ti.template(), identity: ti.template()) -> ti.i32:
+        if ti.static(identity):   # not re-sorted: sphere i was sphere i at the last build
+            for i in range(n):
+                self.perm[i] = i
         for i in range(n):
             c = 0
             if self.state.alive[i]:
@@ -515,15 +513,23 @@ class Neighbours:
 
     @ti.kernel
     def _fill(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
-              old_hist: ti.template(), periodic: ti.template(), two_level: ti.template()):
+              old_hist: ti.template(), buf: ti.template(), periodic: ti.template(),
+              two_level: ti.template()):
+        """Write the list counted by `_count`, then index its mirrors (one launch: the second
+        loop starts when the first has finished)."""
         for i in range(n):
             if self.state.alive[i]:
                 self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.x_ref[i] = self.state.pos[i]
         self.max_disp2[None] = 0.0
+        self._mirror_loop(n, nbr, buf)
 
     @ti.kernel
     def _mirror(self, n: ti.i32, nbr: ti.template(), buf: ti.template()):
+        self._mirror_loop(n, nbr, buf)
+
+    @ti.func
+    def _mirror_loop(self, n, nbr: ti.template(), buf: ti.template()):
         """buf[k].mirror: for entry k (i -> j) with j < i, the entry j -> i (the list holds
         every pair from both sides)."""
         for i in range(n):
@@ -556,13 +562,11 @@ class Neighbours:
         """Count, check capacity, fill. Returns False (and sets `overflow`) when the storage was
         too small; the caller grows it (`grow`) and calls again."""
         n = self.state.n
-        if not resorted:
-            self._identity_perm(n)
-        total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level)
+        total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level,
+                            not resorted)
         if total > self.pair_capacity:
             return False, total
-        self._fill(n, *self.fields(), self.periodic, self.two_level)
-        self.index_mirrors()
+        self._fill(n, *self.fields(), self.buf, self.periodic, self.two_level)   # and the mirrors
         self.n_pairs = total
         self.builds += 1
         return True, total

@@ -145,11 +145,13 @@ class State:
                 out[i, 2 + c] = self.pos[i][c]
                 out[i, 5 + c] = self.vel[i][c]
                 out[i, 8 + c] = self.omega[i][c]
+            out[i, 11] = ti.cast(self.alive[i], ti.f64)
+            out[i, 12] = ti.cast(self.chain[i], ti.f64)
 
     def rows(self):
-        """(n, 11) array of pid, body, pos, vel, omega of the live spheres, in one kernel
-        launch (much faster than one ``to_numpy`` per field)."""
-        out = np.empty((self.n, 11), dtype=np.float64)
+        """(n, 13) array of pid, body, pos, vel, omega, alive, chain of the spheres in use, in
+        one kernel launch (much faster than one ``to_numpy`` per field)."""
+        out = np.empty((self.n, 13), dtype=np.float64)
         if self.n:
             self._rows(self.n, out)
         return out

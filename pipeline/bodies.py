@@ -303,11 +303,15 @@ class Bodies:
         ``vel``, ``omega`` in engine row order; ``row_of`` = `row_map`, computed if None)."""
         ids, X, V, Wv = [], [], [], []
         if self.body_ids:
+            from kernels.clump import clump_rows
+
             nb = len(self.body_ids)
             ids += self.body_ids
-            X.append(self.cf.X.to_numpy()[:nb])
-            V.append(self.cf.V.to_numpy()[:nb])
-            Wv.append(self.cf.omega.to_numpy()[:nb])
+            rows = np.empty((self.cf.count[None], 9))
+            clump_rows(self.cf, rows)
+            X.append(rows[:nb, 0:3])
+            V.append(rows[:nb, 3:6])
+            Wv.append(rows[:nb, 6:9])
         fro = [i for i in self.frozen if i not in dropped]
         if fro:
             ids += fro

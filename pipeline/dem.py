@@ -773,15 +773,19 @@ class Simulation:
 
     def snapshot(self):
         """Rows of the current state, one per free sphere and per body: dict of column -> array,
-        sorted by id (a clump's row is its centre of mass, a fibre's its mass-weighted mean)."""
+        sorted by id (a clump's row is its centre of mass, a fibre's its mass-weighted mean);
+        beside the output columns, ``alive`` (int32): 0 for a particle any of whose spheres
+        the engine froze (e.g. below the domain floor)."""
         st = self.engine.state
-        r = st.rows()  # row order: pid, body, pos, vel, omega
+        r = st.rows()  # columns: pid, body, pos, vel, omega, alive, chain
         pid = r[:, 0].astype(np.int64)
         pos, vel, om = r[:, 2:5], r[:, 5:8], r[:, 8:11]
         keep = r[:, 1] < 0                       # clump members: their body's row instead
         if self.bodies.fibres:
-            keep &= st.chain.to_numpy()[: st.n] < 0
-        ids = self.sphere_ids[pid[keep]]
+            keep &= r[:, 12] < 0
+        owner = self.sphere_ids[pid]
+        dead = np.bincount(owner, r[:, 11] == 0, minlength=int(owner.max(initial=-1)) + 1) > 0
+        ids = owner[keep]
         row_of = np.empty(len(pid), np.int64)
         row_of[pid] = np.arange(len(pid))
         if self.period and self.bodies.fibres:
@@ -801,6 +805,11 @@ class Simulation:
             flat[:, 0] = wrap_x(flat[:, 0], self.period)
         for k, name in enumerate(PARQUET_COLUMNS[2:]):
             out[name] = flat[:, k].copy()
+        # a frozen body (`remove` keep_rows) has no spheres in use: alive through its last state
+        alive = np.ones(len(out["id"]), bool)
+        known = out["id"] < len(dead)
+        alive[known] = ~dead[out["id"][known]]
+        out["alive"] = alive.astype(np.int32)
         return out
 
     def _join_fibres(self, pos, row_of):

@@ -1130,9 +1130,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
         """Snapshot rows (one per particle: a clump's centre of mass, a fibre's mean) and each
         row's engine flag: 0 when any of its spheres was frozen (e.g. below the domain floor)."""
         snap = sim.snapshot()
-        dead_sphere = sim.engine.state.alive.to_numpy()[sim.bodies.row_map()] == 0   # by sphere pid
-        dead = np.bincount(sim.sphere_ids, dead_sphere, minlength=len(info)) > 0
-        return snap, (~dead[snap["id"]]).astype(np.int32)
+        return snap, snap["alive"]
 
     def frame():
         if vtk:

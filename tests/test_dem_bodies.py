@@ -329,6 +329,7 @@ def test_fibre_leaving_the_domain_is_frozen_whole(taichi):
                   domain={"min": [-0.05, -0.05, -0.01], "max": [0.05, 0.05, 0.02]},
                   rayleigh_fraction=0.1)
     sim = Simulation(sc)
+    assert list(sim.snapshot()["alive"]) == [1, 1]
     sim.advance(int(0.06 / sim.dt))   # free fall 17.7 mm: all of it is below -0.01 m
     st = sim.engine.state
     rows = sim.rows_of(0)
@@ -339,6 +340,7 @@ def test_fibre_leaving_the_domain_is_frozen_whole(taichi):
     assert sim.bodies.cf.count[None] == 0                 # the clump left the body arrays
     snap = sim.snapshot()
     assert list(snap["id"]) == [0, 1] and snap["z"][1] < -0.01
+    assert list(snap["alive"]) == [0, 0]   # the accounting's left_domain flag (pipeline.accounting)
     assert x[:, 2].min() < -0.01 < x[:, 2].max()  # frozen as it crossed, where it was
     assert list(sim.particle_table()["active"]) == [False, False]
 
