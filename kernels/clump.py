@@ -271,9 +271,9 @@ def integrate_clumps(cf: ti.template(), pos: ti.template(), vel: ti.template(), 
 
 
 @ti.kernel
-def clump_rows(cf: ti.template(), out: ti.types.ndarray()):
-    """(count, 9) rows X, V, omega of the clumps, in one launch (output and checks)."""
-    for b in range(cf.count[None]):
+def clump_rows(cf: ti.template(), n: ti.i32, out: ti.types.ndarray()):
+    """Rows X, V, omega of the first n clumps into out (n, 9), in one launch (output, checks)."""
+    for b in range(n):
         for c in ti.static(range(3)):
             out[b, c] = cf.X[b][c]
             out[b, 3 + c] = cf.V[b][c]

@@ -307,8 +307,8 @@ class Bodies:
 
             nb = len(self.body_ids)
             ids += self.body_ids
-            rows = np.empty((self.cf.count[None], 9))
-            clump_rows(self.cf, rows)
+            rows = np.empty((nb, 9))
+            clump_rows(self.cf, nb, rows)
             X.append(rows[:nb, 0:3])
             V.append(rows[:nb, 3:6])
             Wv.append(rows[:nb, 6:9])

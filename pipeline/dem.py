@@ -784,7 +784,7 @@ class Simulation:
         if self.bodies.fibres:
             keep &= r[:, 12] < 0
         owner = self.sphere_ids[pid]
-        dead = np.bincount(owner, r[:, 11] == 0, minlength=int(owner.max(initial=-1)) + 1) > 0
+        dead = np.bincount(owner, r[:, 11] == 0, minlength=len(self.records)) > 0   # by particle id
         ids = owner[keep]
         row_of = np.empty(len(pid), np.int64)
         row_of[pid] = np.arange(len(pid))
@@ -805,11 +805,7 @@ class Simulation:
             flat[:, 0] = wrap_x(flat[:, 0], self.period)
         for k, name in enumerate(PARQUET_COLUMNS[2:]):
             out[name] = flat[:, k].copy()
-        # a frozen body (`remove` keep_rows) has no spheres in use: alive through its last state
-        alive = np.ones(len(out["id"]), bool)
-        known = out["id"] < len(dead)
-        alive[known] = ~dead[out["id"][known]]
-        out["alive"] = alive.astype(np.int32)
+        out["alive"] = (~dead[out["id"]]).astype(np.int32)
         return out
 
     def _join_fibres(self, pos, row_of):
