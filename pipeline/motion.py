@@ -94,8 +94,11 @@ class DeckMotion:
 
     def starting(self, start: float, ramp: float) -> "DeckMotion":
         """The same motion, still before ``start`` [s], brought to full amplitude over ``ramp`` [s]."""
-        if start < 0 or ramp < 0 or (start > 0 and ramp == 0):
-            raise ValueError(f"a drive starting at {start:g} s needs start >= 0 and ramp > 0 (got {ramp:g} s)")
+        if start < 0 or ramp < 0:
+            raise ValueError(f"start and ramp must be >= 0 (got {start:g} s, {ramp:g} s)")
+        if start > 0 and ramp == 0:
+            raise ValueError("must be > 0 with a late start (a deck that jumps to full amplitude "
+                             "jumps in position)")
         return replace(self, start=float(start), ramp=float(ramp))
 
     @property

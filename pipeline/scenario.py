@@ -415,10 +415,10 @@ def parse_deck(data) -> Deck | None:
         motion = DeckMotion.from_harmonics(harm, centre=centre, where="deck.motion.harmonics")
         start = as_float(m.get("start", 0.0), "deck.motion.start", nonnegative=True)
         ramp = as_float(m.get("ramp", 0.0), "deck.motion.ramp", nonnegative=True)
-        if start > 0 and ramp == 0:
-            raise ConfigError("deck.motion.ramp", "must be > 0 when the motion starts late "
-                              "(a deck that jumps to full amplitude jumps in position)")
-        motion = motion.starting(start, ramp)
+        try:
+            motion = motion.starting(start, ramp)
+        except ValueError as err:
+            raise ConfigError("deck.motion.ramp", str(err)) from None
     side = _bool(data.get("side_walls", False), "deck.side_walls")
     ends = data.get("end_walls", "none")
     if ends is None or ends is False:

@@ -475,9 +475,10 @@ def parse_stage2(config: dict, base: str | Path = ".") -> Stage2Spec:
     drive_start = as_float(extras.get("drive_start", 0.0), "dem.drive_start", nonnegative=True)
     drive_ramp = as_float(extras.get("drive_ramp", 0.1 if drive_start > 0 else 0.0), "dem.drive_ramp",
                           nonnegative=True)
-    if drive_start > 0 and drive_ramp == 0:
-        raise ConfigError("dem.drive_ramp", "must be > 0 with a drive_start (a deck that jumps to "
-                          "full amplitude jumps in position)")
+    try:   # the rule of DeckMotion.starting, checked before any run
+        DeckMotion.still().starting(drive_start, drive_ramp)
+    except ValueError as err:
+        raise ConfigError("dem.drive_ramp", str(err)) from None
     if drive_start + drive_ramp >= settings.duration:
         raise ConfigError("dem.drive_start", f"the drive would reach full amplitude at "
                           f"{drive_start + drive_ramp:g} s, not before dem.duration {settings.duration:g} s")

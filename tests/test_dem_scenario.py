@@ -60,6 +60,8 @@ def test_cli_dem_writes_binding_parquet(tmp_path):
     (("length: 0.2 ", "lenght: 0.2 "), "deck.lenght"),
     (("motion: null ", "motion: {harmonics: [{dof: w, amplitude: 0.001, frequency_hz: 46.6}]} "),
      "deck.motion.harmonics[0].dof"),
+    (("motion: null ", "motion: {harmonics: [{dof: z, amplitude: 0.001, frequency_hz: 46.6}], start: 0.1} "),
+     "deck.motion.ramp"),
 ])
 def test_bad_scenario_one_line_exit_2(tmp_path, capsys, edit, key):
     text = BINDING.replace(*edit)

@@ -60,7 +60,7 @@ def test_a_late_start_is_still_then_smooth_then_the_steady_motion():
     np.testing.assert_allclose(m.displacement(0.07), 0.5 * steady.displacement(0.07), rtol=1e-12)
     np.testing.assert_array_equal(m.peak_acceleration(np.zeros((1, 3))),
                                   steady.peak_acceleration(np.zeros((1, 3))))
-    with pytest.raises(ValueError, match="ramp > 0"):
+    with pytest.raises(ValueError, match="must be > 0 with a late start"):
         steady.starting(0.05, 0.0)
 
 

@@ -51,7 +51,7 @@ BAD = [
     (lambda c: c.pop("exciters"), "exciters: missing: the DEM runs need a deck driven"),
     (lambda c: c["dem"].__setitem__("durration", 1.0), "dem.durration: unknown key; did you mean 'duration'?"),
     (lambda c: c["dem"].__setitem__("until", 0.5), "dem.until: must be a mapping"),
-    (lambda c: c["dem"].update(drive_start=0.05, drive_ramp=0.0), "dem.drive_ramp: must be > 0 with a drive_start"),
+    (lambda c: c["dem"].update(drive_start=0.05, drive_ramp=0.0), "dem.drive_ramp: must be > 0 with a late start"),
     (lambda c: c["dem"].update(drive_start=0.12, drive_ramp=0.04), "dem.drive_start: the drive would reach full "
      "amplitude at 0.16 s, not before dem.duration 0.15 s"),
     (lambda c: c["deck"].__setitem__("widht", 0.1), "deck.widht: unknown key; did you mean 'width'?"),
