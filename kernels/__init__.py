@@ -14,6 +14,21 @@ _ARCHS = ("cpu", "gpu", "cuda", "vulkan", "metal")
 QUICK_COMPILE_ENV = "SCREENLAB_QUICK_COMPILE"
 
 
+class LoopMode:
+    """How the outer loops of the kernels that run between steps (list builds, accounting
+    checks, output rows) are compiled: ``serial`` (set by `init_taichi`) when Taichi runs on
+    one CPU thread. A parallel loop is handed to Taichi's thread pool even then, which costs
+    about 80 us per loop on the development machine, more than most of these loops' work; a
+    serial loop runs inline. The loops are order-independent, so the results are the same bits.
+    Kernels read it when they compile (``ti.loop_config(serialize=LOOPS.serial)``), and Taichi's
+    kernel cache keeps the two kinds apart."""
+
+    serial = False
+
+
+LOOPS = LoopMode()
+
+
 def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None, quick_compile=None):
     """Initialise Taichi once for this process (the only place that calls ``ti.init``).
 
@@ -64,6 +79,7 @@ def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None, quick_com
         kwargs["advanced_optimization"] = False
     if threads is not None and arch == "cpu":
         kwargs["cpu_max_num_threads"] = int(threads)
+    LOOPS.serial = arch == "cpu" and threads is not None and int(threads) == 1
     if cache_dir is not None:
         os.makedirs(cache_dir, exist_ok=True)
         kwargs["offline_cache_file_path"] = str(cache_dir)

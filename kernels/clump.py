@@ -40,8 +40,11 @@ boundary).
 """
 
 
+import math
+
 import numpy as np
 import taichi as ti
+from kernels import LOOPS
 
 vec3 = ti.types.vector(3, ti.f64)
 vec4 = ti.types.vector(4, ti.f64)
@@ -236,6 +239,7 @@ def clump_step(cf: ti.template(), pos: ti.template(), vel: ti.template(), omega:
 def wrap_clumps_func(cf: ti.template(), pos: ti.template(), x0, W):
     """Wrap every clump's centre x into [x0, x0 + W) and shift its members by the same amount
     [m] (ti.func: call inside a kernel). A centre already inside is left bit for bit."""
+    ti.loop_config(serialize=LOOPS.serial)
     for b in range(cf.count[None]):
         x = cf.X[b][0]
         shift = -W * ti.floor((x - x0) / W)
@@ -273,11 +277,24 @@ def integrate_clumps(cf: ti.template(), pos: ti.template(), vel: ti.template(), 
 @ti.kernel
 def clump_rows(cf: ti.template(), n: ti.i32, out: ti.types.ndarray()):
     """Rows X, V, omega of the first n clumps into out (n, 9), in one launch (output, checks)."""
+    ti.loop_config(serialize=LOOPS.serial)
     for b in range(n):
         for c in ti.static(range(3)):
             out[b, c] = cf.X[b][c]
             out[b, 3 + c] = cf.V[b][c]
             out[b, 6 + c] = cf.omega[b][c]
+
+
+@ti.kernel
+def lowest_centre(cf: ti.template(), n: ti.i32) -> ti.f64:
+    """The lowest centre height z of the first n clumps [m] (+inf for none): one launch, where
+    reading every centre to the host would cost several (it is asked after every batch of
+    steps)."""
+    z = math.inf
+    ti.loop_config(serialize=LOOPS.serial)
+    for b in range(n):
+        ti.atomic_min(z, cf.X[b][2])
+    return z
 
 
 @ti.kernel
@@ -291,6 +308,7 @@ def scatter_clumps(cf: ti.template(), pos: ti.template(), vel: ti.template(), om
 @ti.kernel
 def remap_clumps(cf: ti.template(), new_index: ti.template(), n_slots: ti.i32):
     """After the engine re-orders its spheres (``new_index[old] = new``), follow them."""
+    ti.loop_config(serialize=LOOPS.serial)
     for k in range(n_slots):
         cf.sphere_of[k] = new_index[cf.sphere_of[k]]
 

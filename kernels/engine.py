@@ -63,6 +63,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import clump as clump_kernels
+from kernels import LOOPS
 from kernels.contact import (hertz_mindlin, jkr_hertz_mindlin, jkr_reach, rolling_relative,
                              rolling_standard, rolling_total)
 from kernels.deck import MAX_PLATES, N_WALL_SLOTS, SLOTS_PER_PLATE, DeckGeometry, plate_contacts
@@ -167,6 +168,9 @@ class Engine:
         self.grav = ti.Vector.field(3, ti.f64, shape=())
         self.kill_z_f = ti.field(ti.f64, shape=())
         self.kill_z_f[None] = self.kill_z
+        # spheres the integration has frozen below kill_z, a running count: the host's accounting
+        # runs its full check whenever it has changed (kernels.region)
+        self.frozen = ti.field(ti.i32, shape=())
         # physics options are runtime flags (one compiled kernel serves every setting)
         self.opt_clamp = ti.field(ti.i32, shape=())
         self.opt_rolling_rel = ti.field(ti.i32, shape=())
@@ -591,6 +595,7 @@ class Engine:
                 ti.atomic_max(self.nb.max_disp2[None], d.dot(d))
                 if x.z < kill_z:
                     s.alive[i] = 0
+                    self.frozen[None] += 1
 
     @ti.func
     def _one_step(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
@@ -643,6 +648,7 @@ class Engine:
 
     @ti.kernel
     def _load_poses(self, poses: ti.types.ndarray(dtype=ti.f64, ndim=2), rows: ti.i32):
+        ti.loop_config(serialize=LOOPS.serial)
         for k, q in ti.ndrange(rows, 12):
             self.pose_table[k, q] = poses[k, q]
 
@@ -678,6 +684,7 @@ class Engine:
         Rd = self.pose_R[None]
         centre = self.pose_c[None]
         x_cen = centre + self.pose_u[None]
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             cand = 0
             if s.alive[i]:
@@ -723,6 +730,7 @@ class Engine:
         s = self.state
         W = self.nb.period_f[None]
         x0 = -0.5 * W
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             if s.body[i] < 0:
                 x = s.pos[i][0]
@@ -732,11 +740,13 @@ class Engine:
 
     @ti.kernel
     def _inverse_perm(self, n: ti.i32):
+        ti.loop_config(serialize=LOOPS.serial)
         for k in range(n):
             self.new_index[self.nb.perm[k]] = k
 
     @ti.kernel
     def _permute(self, n: ti.i32):
+        ti.loop_config(serialize=LOOPS.serial)
         for k in range(n):
             o = self.nb.perm[k]
             for q in ti.static(range(len(_FIELD_NAMES))):
@@ -744,6 +754,7 @@ class Engine:
             for sl in range(N_WALL_SLOTS):
                 self.tmp_wall_hist[sl, k] = self.wall_hist[sl, o]
             self.tmp_wall_touch[k] = self.wall_touch[o]
+        ti.loop_config(serialize=LOOPS.serial)
         for k in range(n):
             for q in ti.static(range(len(_FIELD_NAMES))):
                 self._state_fields[q][k] = self._tmp_fields[q][k]

@@ -40,6 +40,7 @@ import math
 
 import numpy as np
 import taichi as ti
+from kernels import LOOPS
 
 
 SCAN_CHUNK = 256   # entries one thread adds up in the parallel prefix sum
@@ -236,8 +237,10 @@ class CellGrid:
         """Integer atomic counts, a prefix sum and a fill over the n_used buckets of the box
         (not the whole storage), so a bucket lists its spheres in index order."""
         s = self.state
+        ti.loop_config(serialize=LOOPS.serial)
         for b in range(n_used + 1):
             self.count[b] = 0
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             b = n_used
             if s.alive[i]:
@@ -419,14 +422,17 @@ class Neighbours:
     @ti.kernel
     def _cell_order_perm(self, n: ti.i32):
         # new sphere k is old sphere perm[k]: the k-th in cell order (the caller permutes, re-bins)
+        ti.loop_config(serialize=LOOPS.serial)
         for k in range(n):
             self.perm[k] = self.grid.spheres[k]
 
     @ti.kernel
     def _save_old(self, n: ti.i32, n_pairs: ti.i32, nbr: ti.template(), hist: ti.template(),
                   old_nbr: ti.template(), old_hist: ti.template()):
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n + 1):
             self.old_off[i] = self.off[i]
+        ti.loop_config(serialize=LOOPS.serial)
         for k in range(n_pairs):
             old_nbr[k] = nbr[k]
             old_hist[k] = hist[k]
@@ -496,8 +502,10 @@ class Neighbours:
                old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template(),
                two_level: ti.template(), identity: ti.template()) -> ti.i32:
         if ti.static(identity):   # not re-sorted: sphere i was sphere i at the last build
+            ti.loop_config(serialize=LOOPS.serial)
             for i in range(n):
                 self.perm[i] = i
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             c = 0
             if self.state.alive[i]:
@@ -517,6 +525,7 @@ class Neighbours:
               two_level: ti.template()):
         """Write the list counted by `_count`, then index its mirrors (one launch: the second
         loop starts when the first has finished)."""
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             if self.state.alive[i]:
                 self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
@@ -532,6 +541,7 @@ class Neighbours:
     def _mirror_loop(self, n, nbr: ti.template(), buf: ti.template()):
         """buf[k].mirror: for entry k (i -> j) with j < i, the entry j -> i (the list holds
         every pair from both sides)."""
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             for k in range(self.off[i], self.off[i + 1]):
                 j = nbr[k]

@@ -27,6 +27,7 @@ gamma [J/m^2] (JKR surface energy, 0 = no cohesion; see `kernels.contact.jkr_her
 
 import numpy as np
 import taichi as ti
+from kernels import LOOPS
 
 MAX_MATERIALS = 16
 
@@ -138,6 +139,7 @@ class State:
 
     @ti.kernel
     def _rows(self, n: ti.i32, out: ti.types.ndarray()):
+        ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             out[i, 0] = ti.cast(self.pid[i], ti.f64)
             out[i, 1] = ti.cast(self.body[i], ti.f64)

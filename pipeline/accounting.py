@@ -127,6 +127,7 @@ class Detector:
     level: np.ndarray = None                          # (n,) deck level the particle is above
     gone: np.ndarray = None                           # (n,) bool: removed (discharged / left)
     rows: list = field(default_factory=list)          # event rows (tuples of EVENT_COLUMNS)
+    _region: tuple = field(default=None, repr=False)  # `quiet_region`, once computed
 
     def __post_init__(self):
         if self.level is None:
@@ -177,6 +178,24 @@ class Detector:
             self.gone[pid] = True
             remove.append(pid)
         return np.array(remove, np.int64)
+
+    def quiet_region(self):
+        """What the engine's quiet test needs (`kernels.region.QuietTest`,
+        `pipeline.dem.Simulation.nothing_to_report`) for particles at deck level 0: (lo, hi,
+        origin, rot, half_len, half_wid, thick, end_y), the domain box, the top plate
+        (`PlateBox`) and the top deck's discharge end, in the deck frame [m]; the same tuple at
+        every call. None while a live particle has passed the top deck: its events (on a deck
+        below, or through the lowest) are not covered."""
+        if np.any(self.level[~self.gone] > 0):
+            return None
+        if self._region is None:
+            if self.geom.decks:
+                top = self.geom.decks[0]
+                plate = (top.origin, top.rot, top.half_len, top.half_wid, top.thick)
+            else:   # nothing to pass through
+                plate = (np.zeros(3), np.eye(3), 0.0, 0.0, math.inf)
+            self._region = (self.geom.lo, self.geom.hi, *plate, float(self.geom.discharge_y[0]))
+        return self._region
 
     def _event(self, pid, event, deck, t, x):
         self.rows.append((int(pid), event, int(deck), float(t), float(x[0]), float(x[1]), float(x[2])))

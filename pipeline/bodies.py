@@ -293,6 +293,10 @@ class Bodies:
         """Ids of live clumps whose centre lies below z [m]."""
         if not self.body_ids:
             return []
+        from kernels.clump import lowest_centre
+
+        if lowest_centre(self.cf, len(self.body_ids)) >= z:
+            return []
         X = self.cf.X.to_numpy()[: len(self.body_ids)]
         return [i for i, x in zip(self.body_ids, X) if x[2] < z]
 

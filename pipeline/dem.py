@@ -480,6 +480,8 @@ class Simulation:
             self._sphere_id.append(k)
         self._next_id = len(P)
         self._dropped = set()
+        self._frozen_seen = None   # the engine's frozen count at the last full accounting check
+        self._quiet = self._quiet_region = None   # `nothing_to_report`'s kernel and its region
         self._feeds = []
         for b in sc.bodies:
             self._add_one(sc.templates[b.template], b.position, b.quaternion, b.velocity,
@@ -711,6 +713,7 @@ class Simulation:
         self._sphere_id = [int(i) for i in data["sphere_id"]]
         self._next_id = int(data["next_id"])
         self._dropped = {int(i) for i in data["dropped"]}
+        self._frozen_seen = None
         self._feeds = [(int(s), str(sp), int(c), lo, hi, v, int(seed), str(o)) for
                        s, sp, c, lo, hi, v, seed, o in
                        zip(data["feed_step"], data["feed_species"], data["feed_count"],
@@ -755,6 +758,36 @@ class Simulation:
         below = self.bodies.clumps_below(eng.kill_z)
         if below:  # clumps that fell out of the domain: frozen like free spheres are
             self.remove(below, keep_rows=True)
+            self._frozen_seen = None   # the accounting has news (`nothing_to_report`)
+
+    def nothing_to_report(self, pose, region):
+        """True when the accounting's check can find no event now (`kernels.region`): nothing
+        frozen since the last call that returned False (the engine's spheres below the domain
+        floor, the clumps `advance` froze there), and every live free sphere and clump centre
+        inside the quiet region. One kernel launch instead of reading every particle's state.
+
+        Parameters
+        ----------
+        pose : (centre (3,), R (3, 3), u (3,)) of the deck now (`pipeline.accounting.deck_pose`)
+        region : (lo, hi, origin, rot, half_len, half_wid, thick, end_y) in the deck frame
+            (`pipeline.accounting.Detector.quiet_region`; the same object while it holds)
+        """
+        from kernels.region import QuietTest
+
+        eng = self.engine
+        if self._quiet is None:
+            cf = self.bodies.cf
+            self._quiet = QuietTest(eng.state, cf.X if cf is not None else eng.state.pos, eng.frozen)
+        if region is not self._quiet_region:
+            self._quiet.set_region(*region)
+            self._quiet_region = region
+        if self._frozen_seen is not None:
+            c, R, u = pose
+            if self._quiet.count(eng.state.n, len(self.bodies.body_ids),
+                                 np.concatenate([c, np.ravel(R), u]), self._frozen_seen) == 0:
+                return True
+        self._frozen_seen = int(eng.frozen[None])
+        return False
 
     def by_id(self, *names):
         """Arrays of the named per-sphere fields ordered by sphere (pid: the arrays are re-sorted

@@ -1155,9 +1155,13 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
         return pd.DataFrame({c: snap[c][keep] for c in PARQUET_COLUMNS})
 
     def check():
+        pose = deck_pose(sim.motion, sim.time)
+        region = det.quiet_region()
+        if region is not None and sim.nothing_to_report(pose, region):
+            return   # no particle can have an event: the states need not be read
         snap, alive = particles_now()
         pos = np.column_stack([snap["x"], snap["y"], snap["z"]])
-        gone = det.check(sim.time, snap["id"], pos, alive, deck_pose(sim.motion, sim.time))
+        gone = det.check(sim.time, snap["id"], pos, alive, pose)
         if len(gone):
             sim.remove(gone)
 
