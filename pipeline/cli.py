@@ -167,6 +167,68 @@ def cmd_rpix(args) -> int:
     return 0
 
 
+def cmd_transport(args) -> int:
+    import math
+
+    from pipeline import transport
+    from pipeline.config import load_yaml
+
+    config = load_yaml(args.config)
+    result = _stage1(args)
+    if not result.machine.exciters:
+        raise ConfigError("exciters", "missing: without an exciter nothing is conveyed")
+    point = (as_vector(list(args.point), "--point") if args.point is not None
+             else np.asarray(result.settings.points.get("deck_centre", (0.0, 0.0, 0.0)), float))
+    deck = config.get("deck") or {}
+    incline = args.inclination if args.inclination is not None else deck.get("inclination_deg")
+    if incline is None:
+        raise ConfigError("--inclination", "the study has no deck.inclination_deg: give the deck's inclination [deg]")
+    mu, source = args.mu, "--mu"
+    if mu is None:
+        from pipeline.study import parse_stage2
+
+        if "dem" not in config:
+            raise ConfigError("--mu", "the study has no DEM materials: give the friction coefficient")
+        spec = parse_stage2(config, Path(args.config).parent)
+        material = next(sp.material for sp in spec.feed.species if sp.name == spec.product)
+        mu = transport.pair_friction(spec.interactions, material, spec.deck["material"])
+        if mu is None:
+            raise ConfigError("--mu", f"no friction of {material} on {spec.deck['material']} in the study's interactions")
+        source = f"{material} on {spec.deck['material']}"
+    alpha = math.radians(float(incline))
+    motions = {"coupled": result.motion}
+    for j, name in enumerate(DOF_NAMES):
+        if np.any(np.abs(result.motion.amplitude[:, j]) > 1e-12):
+            motions[f"{name} alone"] = result.motion.only(name)
+    rows = {}
+    for name, motion in motions.items():
+        c = transport.deck_conveying(motion, point, alpha, mu, args.steps)
+        rows[name] = {"throw_number": c.throw_number, "flight_share": c.flight_share,
+                      "slide_share": c.slide_share, "speed_m_s": c.speed}
+    stick = transport.deck_conveying(result.motion, point, alpha, transport.STICKING, args.steps).speed
+    out = {"point_m": point.tolist(), "inclination_deg": float(incline), "mu": mu, "mu_source": source,
+           "motions": rows, "sticking_speed_m_s": stick}
+    if args.target is not None:
+        out["target_speed_m_s"] = args.target
+        out["amplitude_factor_for_target"] = transport.amplitude_for_speed(
+            result.motion, point, alpha, mu, args.target, args.steps)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"one particle at deck point {point.tolist()} m, plate inclined {float(incline):g} deg, "
+          f"friction {mu:g} ({source}); speed along the slope relative to the deck (+ = to discharge)")
+    print(f"{'motion':>12} {'throw number':>13} {'flight':>7} {'sliding':>8} {'speed [m/s]':>12}")
+    for name, r in rows.items():
+        print(f"{name:>12} {r['throw_number']:13.3f} {r['flight_share']:7.3f} {r['slide_share']:8.3f} "
+              f"{r['speed_m_s']:12.4f}")
+    print(f"coupled, sticking while in contact (friction {transport.STICKING:g}): {stick:.4f} m/s")
+    if args.target is not None:
+        k = out["amplitude_factor_for_target"]
+        print(f"{args.target:g} m/s needs every amplitude x {k:.3f}" if k is not None
+              else f"{args.target:g} m/s is not reached with the amplitudes x 0.1 to x 10")
+    return 0
+
+
 def cmd_damping(args) -> int:
     from pipeline.config import load_study, require
     from pipeline.damping import CalibrationInput, calibrate, parse_calibration, report_lines
@@ -370,6 +432,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=int, default=400)
     p.add_argument("--out", help="output folder (default out/<config name>)")
     p.set_defaults(func=cmd_trajectory)
+
+    p = sub.add_parser("transport", help="conveying speed of one particle on the deck: the throw-and-slide model")
+    p.add_argument("config")
+    p.add_argument("--point", nargs=3, type=float, metavar=("X", "Y", "Z"),
+                   help="deck point, offset from the centre of mass [m] (default stage1.points.deck_centre)")
+    p.add_argument("--mu", type=float, help="friction coefficient (default: the study's product on the deck)")
+    p.add_argument("--inclination", type=float, help="plate inclination [deg] (default deck.inclination_deg)")
+    p.add_argument("--target", type=float, help="also find the amplitude factor that gives this speed [m/s]")
+    p.add_argument("--steps", type=int, default=2000, help="steps per period (default 2000)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_transport)
 
     p = sub.add_parser("rpix", help="trajectory complexity R_pix ([Sifter] Eq. 15) of several studies")
     p.add_argument("studies", nargs="+")

@@ -2,7 +2,7 @@
 # below, unchanged); stage 2 is a SCALED-DOWN DEM of [TLIVS]'s screen, sized so that eta -- the ginseng
 # screened out over the discharge end over the ginseng fed ([TLIVS] Eq. 57) -- is measured once it has
 # levelled off, and so that all its runs, three seeds of each, finish within 15 minutes on 2 cores
-# (measured: 12 min 8 s with a warm Taichi cache, 15 min 40 s on a fresh home folder; docs/studies/tlivs.md).
+# (measured: 11 min 57 s from a clean clone on a fresh home folder; docs/studies/tlivs.md).
 # What is scaled and why:
 #
 #  * deck: a 0.25 m inclined section (the paper's is 1.5 m), 15 deg, with the horizontal feed section
