@@ -287,9 +287,9 @@ def clump_rows(cf: ti.template(), n: ti.i32, out: ti.types.ndarray()):
 
 @ti.kernel
 def lowest_centre(cf: ti.template(), n: ti.i32) -> ti.f64:
-    """The lowest centre height z of the first n clumps [m] (+inf for none): one launch, where
-    reading every centre to the host would cost several (it is asked after every batch of
-    steps)."""
+    """The lowest centre height z of the first n clumps [m] (the largest f64 for none): one
+    launch, where reading every centre to the host would cost several (it is asked after every
+    batch of steps)."""
     z = math.inf
     ti.loop_config(serialize=LOOPS.serial)
     for b in range(n):

@@ -204,7 +204,7 @@ def cmd_transport(args) -> int:
     for name, motion in motions.items():
         c = transport.deck_conveying(motion, point, alpha, mu, args.steps)
         rows[name] = {"throw_number": c.throw_number, "flight_share": c.flight_share,
-                      "slide_share": c.slide_share, "speed_m_s": c.speed}
+                      "slide_share": c.slide_share, "speed_m_s": c.speed, "steady": c.steady}
     stick = transport.deck_conveying(result.motion, point, alpha, transport.STICKING, args.steps).speed
     out = {"point_m": point.tolist(), "inclination_deg": float(incline), "mu": mu, "mu_source": source,
            "motions": rows, "sticking_speed_m_s": stick}
@@ -220,7 +220,7 @@ def cmd_transport(args) -> int:
     print(f"{'motion':>12} {'throw number':>13} {'flight':>7} {'sliding':>8} {'speed [m/s]':>12}")
     for name, r in rows.items():
         print(f"{name:>12} {r['throw_number']:13.3f} {r['flight_share']:7.3f} {r['slide_share']:8.3f} "
-              f"{r['speed_m_s']:12.4f}")
+              f"{r['speed_m_s']:12.4f}" + ("" if r["steady"] else "  not steady: still speeding up"))
     print(f"coupled, sticking while in contact (friction {transport.STICKING:g}): {stick:.4f} m/s")
     if args.target is not None:
         k = out["amplitude_factor_for_target"]

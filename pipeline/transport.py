@@ -66,6 +66,12 @@ class Conveying:
     lift_off_phase: float
     period: float
 
+    @property
+    def steady(self) -> bool:
+        """The two measuring windows agree (0.1 %, or 1e-6 m/s): a periodic steady state, not a
+        particle still speeding up (a slope steeper than the friction holds)."""
+        return math.isclose(self.speed, self.speed_check, rel_tol=1e-3, abs_tol=1e-6)
+
 
 def deck_loads(motion: DeckMotion, point, inclination_rad: float, t) -> tuple[np.ndarray, np.ndarray]:
     """Per unit mass, at times t (n,) [s]: the drive along the slope f = g sin α - a·s and the

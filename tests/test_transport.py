@@ -36,6 +36,7 @@ def test_still_incline_slides_at_the_closed_form_rate_or_sticks():
     assert math.isclose(r.speed, acc * 6.5 * T, rel_tol=1e-4)
     assert math.isclose(r.speed_check, acc * 3.5 * T, rel_tol=1e-4)
     assert r.flight_share == 0.0 and r.slide_share == 1.0 and math.isnan(r.lift_off_phase)
+    assert not r.steady
     still = convey(*_linear_loads(alpha, 0.0, 0.0), T, 0.5, G * math.cos(alpha))
     assert still.speed == 0.0 and still.slide_share == 0.0
 
@@ -95,7 +96,7 @@ def test_sticking_particle_on_a_linear_conveyor_moves_at_the_closed_form_speed()
     assert r.speed > 0.01                      # thrown down the slope (+s) as the plate rises
     # first order in the step: 1.4e-3 low with 1000 steps a period, 8e-5 with 4000, 5e-5 with 16000
     assert math.isclose(r.speed, rel / T, rel_tol=5e-4)
-    assert math.isclose(r.speed, r.speed_check, rel_tol=1e-6)   # a periodic steady state
+    assert math.isclose(r.speed, r.speed_check, rel_tol=1e-6) and r.steady
     assert r.slide_share == 0.0
 
 
