@@ -185,16 +185,19 @@ def cmd_transport(args) -> int:
         raise ConfigError("--inclination", "the study has no deck.inclination_deg: give the deck's inclination [deg]")
     mu, source = args.mu, "--mu"
     if mu is None:
+        from pipeline.scenario import parse_interactions, parse_materials
         from pipeline.study import parse_stage2
 
         if "dem" not in config:
             raise ConfigError("--mu", "the study has no DEM materials: give the friction coefficient")
         spec = parse_stage2(config, Path(args.config).parent)
         material = next(sp.material for sp in spec.feed.species if sp.name == spec.product)
-        mu = transport.pair_friction(spec.interactions, material, spec.deck["material"])
-        if mu is None:
-            raise ConfigError("--mu", f"no friction of {material} on {spec.deck['material']} in the study's interactions")
-        source = f"{material} on {spec.deck['material']}"
+        pairs = parse_interactions(spec.interactions, parse_materials(spec.materials))
+        deck_material = spec.deck["material"]
+        if frozenset((material, deck_material)) not in pairs:
+            raise ConfigError("--mu", f"no friction of {material} on {deck_material} in the study's interactions")
+        mu = pairs[frozenset((material, deck_material))].friction
+        source = f"{material} on {deck_material}"
     alpha = math.radians(float(incline))
     motions = {"coupled": result.motion}
     for j, name in enumerate(DOF_NAMES):

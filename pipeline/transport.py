@@ -142,15 +142,6 @@ def deck_conveying(motion: DeckMotion, point, inclination_rad: float, mu: float,
     return convey(drive, load, period, mu, G * math.cos(inclination_rad), settle, measure)
 
 
-def pair_friction(interactions: list, a: str, b: str) -> float | None:
-    """The friction coefficient [-] of materials a and b in a study's ``interactions`` list
-    (scenario style: ``{materials: [a, b], friction: ...}``), None if the pair is not listed."""
-    for item in interactions:
-        if sorted(item.get("materials", [])) == sorted([a, b]) and "friction" in item:
-            return float(item["friction"])
-    return None
-
-
 def scaled(motion: DeckMotion, factor: float) -> DeckMotion:
     """The same motion with every amplitude multiplied by ``factor`` [-]."""
     from dataclasses import replace
