@@ -167,6 +167,23 @@ def cmd_rpix(args) -> int:
     return 0
 
 
+def _product_friction(config: dict, path: Path) -> tuple[float, str]:
+    """The friction coefficient of the study's product material on its deck material, and a
+    label naming them (`screenlab transport` without --mu)."""
+    from pipeline.scenario import parse_interactions, parse_materials
+    from pipeline.study import parse_stage2
+
+    if "dem" not in config:
+        raise ConfigError("--mu", "the study has no DEM materials: give the friction coefficient")
+    spec = parse_stage2(config, path.parent)
+    material = next(sp.material for sp in spec.feed.species if sp.name == spec.product)
+    pair = frozenset((material, spec.deck["material"]))
+    pairs = parse_interactions(spec.interactions, parse_materials(spec.materials))
+    if pair not in pairs:
+        raise ConfigError("--mu", f"no friction of {material} on {spec.deck['material']} in the study's interactions")
+    return pairs[pair].friction, f"{material} on {spec.deck['material']}"
+
+
 def cmd_transport(args) -> int:
     import math
 
@@ -177,27 +194,16 @@ def cmd_transport(args) -> int:
     result = _stage1(args)
     if not result.machine.exciters:
         raise ConfigError("exciters", "missing: without an exciter nothing is conveyed")
+    if args.steps < 100:
+        raise ConfigError("--steps", f"must be at least 100 steps a period, got {args.steps}")
     point = (as_vector(list(args.point), "--point") if args.point is not None
              else np.asarray(result.settings.points.get("deck_centre", (0.0, 0.0, 0.0)), float))
-    deck = config.get("deck") or {}
-    incline = args.inclination if args.inclination is not None else deck.get("inclination_deg")
+    incline = args.inclination if args.inclination is not None else (config.get("deck") or {}).get("inclination_deg")
     if incline is None:
         raise ConfigError("--inclination", "the study has no deck.inclination_deg: give the deck's inclination [deg]")
-    mu, source = args.mu, "--mu"
-    if mu is None:
-        from pipeline.scenario import parse_interactions, parse_materials
-        from pipeline.study import parse_stage2
-
-        if "dem" not in config:
-            raise ConfigError("--mu", "the study has no DEM materials: give the friction coefficient")
-        spec = parse_stage2(config, Path(args.config).parent)
-        material = next(sp.material for sp in spec.feed.species if sp.name == spec.product)
-        pairs = parse_interactions(spec.interactions, parse_materials(spec.materials))
-        deck_material = spec.deck["material"]
-        if frozenset((material, deck_material)) not in pairs:
-            raise ConfigError("--mu", f"no friction of {material} on {deck_material} in the study's interactions")
-        mu = pairs[frozenset((material, deck_material))].friction
-        source = f"{material} on {deck_material}"
+    if args.mu is not None and args.mu < 0:
+        raise ConfigError("--mu", f"must be >= 0, got {args.mu:g}")
+    mu, source = (args.mu, "--mu") if args.mu is not None else _product_friction(config, Path(args.config))
     alpha = math.radians(float(incline))
     motions = {"coupled": result.motion}
     for j, name in enumerate(DOF_NAMES):

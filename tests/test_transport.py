@@ -128,3 +128,5 @@ def test_command_on_the_quick_study(capsys):
     assert "--inclination" in capsys.readouterr().err
     assert main(["transport", str(ROOT / "studies" / "zs2560.yaml"), "--inclination", "0"]) == 2
     assert "--mu" in capsys.readouterr().err
+    assert main(["transport", str(study), "--mu", "-0.1"]) == 2
+    assert "--mu: must be >= 0" in capsys.readouterr().err
