@@ -12,8 +12,8 @@ A job is a named call ``func(folder, **kwargs)`` that writes its results into it
 
 A finished job leaves a completion marker ``folder/DONE.json`` (written atomically after the
 job returned, with its result and provenance: job key, host, pid, start/finish time, wall time,
-package versions).  A job whose marker exists with the same key (a hash of the function name
-and its arguments) is never recomputed; a marker with another key (the job's inputs changed) is
+package versions).  A job whose marker exists with the same key (a hash of the function name,
+its arguments and the contents of the files it names as inputs) is never recomputed; a marker with another key (the job's inputs changed) is
 stale and the job runs again.  An interrupted job has no marker and runs again.  A job that
 raises is reported by name (:class:`JobError`) after all other jobs have finished, and its
 folder keeps ``FAILED.txt``: the error on the first line, then the job, host and time, then
@@ -107,12 +107,15 @@ class Job:
     """``func(folder, **kwargs)``; ``func`` is a module-level function or ``"module:function"``.
 
     kwargs must be JSON-serialisable (they are hashed into the job key and recorded).
+    ``inputs`` are files the job reads (a study and its materials file): their contents are part
+    of the key, so a finished job whose input files changed since is run again.
     """
 
     name: str
     func: str
     folder: Path
     kwargs: dict = field(default_factory=dict)
+    inputs: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "func", _func_path(self.func))
@@ -121,12 +124,24 @@ class Job:
             raise ConfigError("job.name", f"{self.name!r}: use letters, digits and . _ = + - only")
 
     def key(self) -> str:
-        """SHA-256 of the function path and the canonical JSON of the arguments."""
+        """SHA-256 of the function path, the canonical JSON of the arguments and, if the job has
+        ``inputs``, each input file's SHA-256 (`file_digest`)."""
+        ident = {"func": self.func, "kwargs": self.kwargs}
+        if self.inputs:
+            ident["inputs"] = {str(p): file_digest(p) for p in self.inputs}
         try:
-            text = json.dumps({"func": self.func, "kwargs": self.kwargs}, sort_keys=True, default=str)
+            text = json.dumps(ident, sort_keys=True, default=str)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"job {self.name}.kwargs", f"must be JSON-serialisable ({exc})") from None
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+def file_digest(path) -> str:
+    """SHA-256 of a file's bytes (hex), or ``"missing"``."""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except FileNotFoundError:
+        return "missing"
 
 
 @dataclass(frozen=True)
@@ -161,6 +176,8 @@ def execute(job: Job) -> JobResult:
         return JobResult(job.name, "skipped", job.folder, done.get("result"), done.get("wall_s", 0.0))
     started = _dt.datetime.now(_dt.timezone.utc)
     t0 = time.perf_counter()
+    key = job.key()   # of the inputs as the job reads them, should they change while it runs
+    inputs = {str(p): file_digest(p) for p in job.inputs}
     try:
         job.folder.mkdir(parents=True, exist_ok=True)
         (job.folder / FAILED).unlink(missing_ok=True)   # an earlier failure: this try replaces it
@@ -170,7 +187,8 @@ def execute(job: Job) -> JobResult:
             json.dumps(result, default=output._jsonable)
         except (TypeError, ValueError):
             raise TypeError(f"the job returned {type(result).__name__}, not a JSON-serialisable dict") from None
-        record = {"job": job.name, "key": job.key(), "func": job.func, "kwargs": job.kwargs, "result": result,
+        record = {"job": job.name, "key": key, "func": job.func, "kwargs": job.kwargs, "inputs": inputs,
+                  "result": result,
                   "wall_s": wall, "started_utc": started.isoformat(timespec="seconds"),
                   "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
                   "host": socket.gethostname(), "pid": os.getpid(), "versions": output.versions()}

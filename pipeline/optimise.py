@@ -1113,7 +1113,7 @@ def dem_evaluator(study: dict, folder: str | Path | None = None) -> dict:
 
     from pipeline.executor import Job, execute
     from pipeline.metrics import analyse_run
-    from pipeline.study import STOP, motion_to_dict, parse_stage2, run_dem, run_motion, run_stage1
+    from pipeline.study import STOP, motion_to_dict, parse_stage2, run_dem, run_motion, run_stage1, study_inputs
 
     folder = Path(folder) if folder is not None else Path(tempfile.mkdtemp(prefix="screenlab-dem-eval-"))
     mf = study.get("materials_file")
@@ -1138,7 +1138,7 @@ def dem_evaluator(study: dict, folder: str | Path | None = None) -> dict:
             name = f"{run}_s{seed}"
             job = Job(name, run_dem, folder / "runs" / name,
                       {"study": str(path), "run": run, "seed": seed, "motion": motion_to_dict(motions[run]),
-                       "threads": None, "progress": False})
+                       "threads": None, "progress": False}, inputs=study_inputs(path))
             res = execute(job)
             _reset_taichi()
             if res.status == "failed":

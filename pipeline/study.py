@@ -1078,6 +1078,7 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     from pipeline import output
     from pipeline.accounting import Detector, deck_pose, geometry_from_plates
     from pipeline.dem import PARQUET_COLUMNS, check_scenario, write_vtk
+    from pipeline.executor import file_digest
     from pipeline.metrics import write_run_tables
     from pipeline.stop_rule import REST_COLUMNS, at_rest, bed_motion, left_times, stop_reason
 
@@ -1094,7 +1095,8 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
     plan = plan_feed(spec.feed, spec.materials, seed)
     sc, info = build_scenario(spec, m, seed, plan)
     check_scenario(sc)
-    ident = {"study": text, "run": run, "seed": seed, "motion": motion}
+    ident = {"inputs": [file_digest(p) for p in study_inputs(study)], "run": run, "seed": seed,
+             "motion": motion}
     if grid_margin is not None:
         ident["grid_margin"] = grid_margin
     key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
@@ -1284,6 +1286,15 @@ def run_dem(folder, study: str, run: str, seed: int, motion: dict, threads: int 
             "wall_time_s": wall, "events": {f"{e}[{d}]": int(c) for (e, d), c in counts.items()}}
 
 
+def study_inputs(study: str | Path) -> tuple:
+    """The files a DEM run of the study reads: the study and, if it names one, its
+    ``materials_file`` (as `parse_stage2` finds it). Their contents key the run's completion
+    marker and checkpoints (`pipeline.executor.Job`), so editing either reruns it on --resume."""
+    study = Path(study).absolute()
+    mf = load_yaml(study).get("materials_file")
+    return (str(study),) + ((str(study.parent / str(mf)),) if mf is not None else ())
+
+
 def resolve_study_files(study: dict, base: str | Path) -> dict:
     """A copy of ``study`` with a relative ``materials_file`` made absolute against ``base``
     (the study file's folder, where :func:`parse_stage2` looks for it), for a copy of the study
@@ -1420,7 +1431,7 @@ def run_study(study: str | Path, out: str | Path, runs: str | None = None, resum
                   "drive": drives[run], "arch": arch, "vtk": vtk}
         if grid_margin is not None:   # (absent otherwise: the job keys of studies without stay as they were)
             kwargs["grid_margin"] = grid_margin
-        jobs.append(Job(name, run_dem, folder, kwargs))
+        jobs.append(Job(name, run_dem, folder, kwargs, inputs=study_inputs(study)))
     t1 = time.perf_counter()
     results = run_jobs(jobs, workers=workers, scheduler=scheduler, raise_on_failure=False,
                        log=lambda s: log(f"stage 2: {s}"))

@@ -1,6 +1,7 @@
 """The job executor: spawn pool and a real Dask LocalCluster give the same results, finished
 jobs are never recomputed (calls counted by marker files), failures are named; sweeps."""
 
+import hashlib
 import json
 import os
 import uuid
@@ -161,6 +162,26 @@ def test_changed_inputs_or_missing_marker_rerun(tmp_path):
     (tmp_path / "out" / "v2" / MARKER).unlink()                     # an interrupted job leaves no marker
     assert run_jobs([job], workers=0)[0].status == "done"
     assert _calls(calls) == 3
+
+
+def test_edited_input_file_reruns_a_finished_job(tmp_path):
+    """A job's input files are part of its key: the same arguments with an edited input file
+    (a study, its materials) run again; unedited, or edited back, they do not."""
+    calls = tmp_path / "calls"
+    calls.mkdir()
+    study = tmp_path / "study.yaml"
+    study.write_text("mu: 0.5\n")
+    job = Job("v2", square_job, tmp_path / "out" / "v2", {"value": 2, "calls": str(calls)}, inputs=(str(study),))
+    assert run_jobs([job], workers=0)[0].status == "done"
+    assert run_jobs([job], workers=0)[0].status == "skipped"
+    recorded = json.loads((job.folder / MARKER).read_text())["inputs"]
+    assert recorded == {str(study): hashlib.sha256(b"mu: 0.5\n").hexdigest()}
+    study.write_text("mu: 0.6\n")
+    assert finished(job) is None
+    assert run_jobs([job], workers=0)[0].status == "done"
+    study.unlink()                                                   # a missing input is a change too
+    assert finished(job) is None
+    assert _calls(calls) == 2
 
 
 def test_path_arguments_and_bad_results(tmp_path):

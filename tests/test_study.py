@@ -307,6 +307,31 @@ def test_run_study_on_dask_local_cluster(tmp_path):
     assert all(r["status"] == "skipped" for r in local["runs"].values())
 
 
+def test_resume_reruns_the_runs_of_an_edited_study_or_materials_file(tmp_path):
+    """--resume keeps a finished run only while the files it read are unchanged: an edited
+    materials file (another friction) or study (another duration) runs it again; the first
+    run's results are not reported as the edited study's."""
+    from pipeline import study as S
+
+    materials = tmp_path / "materials.yaml"
+    materials.write_text((ROOT / "studies" / "materials" / "ginseng_ccf.yaml").read_text())
+    cfg = tiny_config(duration=0.02, checkpoint_interval=0.02)
+    cfg.update(runs=["z"], materials_file="materials.yaml")   # relative to the study's folder
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    run = lambda: S.run_study(path, tmp_path / "o", resume=True, workers=0, figures=False,
+                              log=lambda s: None)["runs"]["z"]
+    assert run()["status"] == "done"
+    assert run()["status"] == "skipped"
+    materials.write_text(materials.read_text().replace("friction: 0.50, rolling", "friction: 0.30, rolling"))
+    assert run()["status"] == "done"
+    cfg["dem"]["duration"] = 0.03
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    assert run()["status"] == "done"
+    meta = json.loads((tmp_path / "o" / "runs" / "z" / "run.json").read_text())
+    assert meta["duration"] == pytest.approx(0.03, abs=0.001)   # (ends on a whole number of steps)
+
+
 def test_still_dofs_share_one_still_deck_run(tmp_path):
     """x and ry do not move in TLIVS's stage 1: one exactly still DEM run serves both."""
     import pandas as pd
