@@ -450,8 +450,8 @@ class Neighbours:
                 r = min_image(r, self.period_f[None], self.inv_period_f[None])
             if r.dot(r) < cut * cut and not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j],
                                                       s.link[i], s.link[j]):
-                if ti.static(write):
-                    k = self.off[i] + cnt
+                k = self.off[i] + cnt
+                if ti.static(write) and k < ti.static(nbr.shape[0]):   # (past it: counted only)
                     nbr[k] = j
                     # the history is kept in the lower-indexed sphere's entry (kernels.engine)
                     h = ti.Vector([0.0, 0.0, 0.0])
@@ -520,6 +520,35 @@ class Neighbours:
         return self.off[n]
 
     @ti.kernel
+    def _count_fill(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                    old_hist: ti.template(), buf: ti.template(), periodic: ti.template(),
+                    two_level: ti.template(), identity: ti.template()) -> ti.i32:
+        """`_count` and `_fill` in one scan, on one thread: sphere i's entries start where
+        i - 1's ended, so each candidate is examined once, not twice. The same list, in the same
+        order. Returns the entries needed; if they exceed the storage, the list is incomplete
+        (the caller grows the storage and builds again)."""
+        if ti.static(identity):
+            ti.loop_config(serialize=True)
+            for i in range(n):
+                self.perm[i] = i
+        self.off[0] = 0
+        ti.loop_config(serialize=True)
+        for i in range(n):
+            c = 0
+            if self.state.alive[i]:
+                c = self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
+            self.nbr_count[i] = c
+            self.off[i + 1] = self.off[i] + c
+            self.x_ref[i] = self.state.pos[i]
+        total = self.off[n]
+        self.total[None] = total
+        self.overflow[None] = ti.cast(total > ti.static(nbr.shape[0]), ti.i32)
+        if total <= ti.static(nbr.shape[0]):
+            self.max_disp2[None] = 0.0
+            self._mirror_loop(n, nbr, buf)
+        return total
+
+    @ti.kernel
     def _fill(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
               old_hist: ti.template(), buf: ti.template(), periodic: ti.template(),
               two_level: ti.template()):
@@ -572,11 +601,17 @@ class Neighbours:
         """Count, check capacity, fill. Returns False (and sets `overflow`) when the storage was
         too small; the caller grows it (`grow`) and calls again."""
         n = self.state.n
-        total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level,
-                            not resorted)
-        if total > self.pair_capacity:
-            return False, total
-        self._fill(n, *self.fields(), self.buf, self.periodic, self.two_level)   # and the mirrors
+        if LOOPS.serial:   # one scan (`_count_fill`)
+            total = self._count_fill(n, *self.fields(), self.buf, self.periodic, self.two_level,
+                                     not resorted)
+            if total > self.pair_capacity:
+                return False, total
+        else:
+            total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level,
+                                not resorted)
+            if total > self.pair_capacity:
+                return False, total
+            self._fill(n, *self.fields(), self.buf, self.periodic, self.two_level)   # and the mirrors
         self.n_pairs = total
         self.builds += 1
         return True, total

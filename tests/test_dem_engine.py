@@ -102,11 +102,12 @@ def test_resort_does_not_change_the_physics():
     assert np.max(np.abs(a[1] - b[1])) < 1e-6
 
 
-def test_neighbour_overflow_grows_and_redoes_the_step():
+@pytest.mark.parametrize("threads", [None, 1])   # two passes; one thread: one scan (_count_fill)
+def test_neighbour_overflow_grows_and_redoes_the_step(threads):
     """A list storage of 64 entries overflows on the first build; the host grows it and redoes
     the build: the run is bit-identical to one with ample storage."""
-    a, (grows, _, n_pairs) = _bed_state(pair_capacity=64)
-    b, (grows_b, _, _) = _bed_state(pair_capacity=1 << 16)
+    a, (grows, _, n_pairs) = _bed_state(threads=threads, pair_capacity=64)
+    b, (grows_b, _, _) = _bed_state(threads=threads, pair_capacity=1 << 16)
     assert n_pairs > 64 and grows >= 1 and grows_b == 0
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
