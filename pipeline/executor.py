@@ -13,8 +13,8 @@ A job is a named call ``func(folder, **kwargs)`` that writes its results into it
 A finished job leaves a completion marker ``folder/DONE.json`` (written atomically after the
 job returned, with its result and provenance: job key, host, pid, start/finish time, wall time,
 package versions).  A job whose marker exists with the same key (a hash of the function name,
-its arguments and the contents of the files it names as inputs) is never recomputed; a marker with another key (the job's inputs changed) is
-stale and the job runs again.  An interrupted job has no marker and runs again.  A job that
+its arguments and the contents of the files it names as inputs) is never recomputed; a marker
+with another key (the job's inputs changed) is stale and the job runs again.  An interrupted job has no marker and runs again.  A job that
 raises is reported by name (:class:`JobError`) after all other jobs have finished, and its
 folder keeps ``FAILED.txt``: the error on the first line, then the job, host and time, then
 the traceback (:func:`failed_runs` lists them; the file goes when the job next runs).

@@ -353,10 +353,12 @@ def _canonical_hash(obj) -> str:
 
 def _file_hashes(study: dict) -> dict:
     """SHA-256 of the files a study names (``materials_file``), by path; {} if none."""
+    from pipeline.executor import file_digest
+
     mf = study.get("materials_file") if isinstance(study, dict) else None
     if mf is None or not Path(str(mf)).is_file():
         return {}
-    return {str(mf): hashlib.sha256(Path(str(mf)).read_bytes()).hexdigest()}
+    return {str(mf): file_digest(mf)}
 
 
 class CachedEvaluator:

@@ -1415,6 +1415,7 @@ def run_study(study: str | Path, out: str | Path, runs: str | None = None, resum
     (out / "runs" / STOP).unlink(missing_ok=True)
     grid_margin = shared_grid_margin(spec, stage1.motion)
     jobs, shared, first = [], {}, {}   # shared: run name -> (job it copies, run)
+    inputs = study_inputs(study)
     for name, run, seed in run_names(spec, selected):
         folder = out / "runs" / name
         if not resume and folder.exists():
@@ -1431,7 +1432,7 @@ def run_study(study: str | Path, out: str | Path, runs: str | None = None, resum
                   "drive": drives[run], "arch": arch, "vtk": vtk}
         if grid_margin is not None:   # (absent otherwise: the job keys of studies without stay as they were)
             kwargs["grid_margin"] = grid_margin
-        jobs.append(Job(name, run_dem, folder, kwargs, inputs=study_inputs(study)))
+        jobs.append(Job(name, run_dem, folder, kwargs, inputs=inputs))
     t1 = time.perf_counter()
     results = run_jobs(jobs, workers=workers, scheduler=scheduler, raise_on_failure=False,
                        log=lambda s: log(f"stage 2: {s}"))
