@@ -604,14 +604,13 @@ class Neighbours:
         if LOOPS.serial:   # one scan (`_count_fill`)
             total = self._count_fill(n, *self.fields(), self.buf, self.periodic, self.two_level,
                                      not resorted)
-            if total > self.pair_capacity:
-                return False, total
         else:
             total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level,
                                 not resorted)
-            if total > self.pair_capacity:
-                return False, total
-            self._fill(n, *self.fields(), self.buf, self.periodic, self.two_level)   # and the mirrors
+            if total <= self.pair_capacity:
+                self._fill(n, *self.fields(), self.buf, self.periodic, self.two_level)   # and the mirrors
+        if total > self.pair_capacity:
+            return False, total
         self.n_pairs = total
         self.builds += 1
         return True, total
