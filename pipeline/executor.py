@@ -128,12 +128,16 @@ class Job:
         ``inputs``, each input file's SHA-256 (`file_digest`)."""
         ident = {"func": self.func, "kwargs": self.kwargs}
         if self.inputs:
-            ident["inputs"] = {str(p): file_digest(p) for p in self.inputs}
+            ident["inputs"] = self.input_digests()
         try:
             text = json.dumps(ident, sort_keys=True, default=str)
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"job {self.name}.kwargs", f"must be JSON-serialisable ({exc})") from None
         return hashlib.sha256(text.encode()).hexdigest()
+
+    def input_digests(self) -> dict:
+        """Path -> `file_digest` of each of ``inputs``."""
+        return {str(p): file_digest(p) for p in self.inputs}
 
 
 def file_digest(path) -> str:
@@ -177,7 +181,7 @@ def execute(job: Job) -> JobResult:
     started = _dt.datetime.now(_dt.timezone.utc)
     t0 = time.perf_counter()
     key = job.key()   # of the inputs as the job reads them, should they change while it runs
-    inputs = {str(p): file_digest(p) for p in job.inputs}
+    inputs = job.input_digests()
     try:
         job.folder.mkdir(parents=True, exist_ok=True)
         (job.folder / FAILED).unlink(missing_ok=True)   # an earlier failure: this try replaces it
