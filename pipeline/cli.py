@@ -503,7 +503,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run every stage of a study")
     p.add_argument("study")
     p.add_argument("--out", help="output folder (default out/<study name>)")
-    p.add_argument("--runs", help="comma-separated runs, e.g. z,rx,coupled (default: the study's runs:)")
+    p.add_argument("--runs", help="comma-separated runs, exactly these, e.g. z,rx,coupled,z_matched "
+                   "(default: the study's runs:, with imposed: matched also their what-if twins)")
     p.add_argument("--resume", action="store_true", help="keep finished runs, continue interrupted ones "
                    "from their last checkpoint")
     p.add_argument("--scheduler", help="Dask scheduler address (tcp://host:8786); default: local processes")

@@ -618,21 +618,22 @@ def _check_periodic_study(deck, imposed: dict, config: dict) -> None:
 
 
 def select_runs(spec: Stage2Spec, selection: str | None) -> tuple:
-    """The runs named in ``--runs a,b`` (default: the study's ``runs``), plus, with
-    ``imposed: matched``, the what-if twin ``<dof>_matched`` of every selected single-DOF run
-    (on a periodic deck width not of ry and rz, whose motion would break the periodicity)."""
+    """The runs named in ``--runs a,b``, exactly; by default the study's ``runs`` plus, with
+    ``imposed: matched``, the what-if twin ``<dof>_matched`` of each of its single-DOF runs (on a
+    periodic deck width not of ry and rz, whose motion would break the periodicity)."""
     from pipeline.scenario import PERIODIC_BREAKING, parse_deck
 
-    out = spec.runs if not selection else tuple(s.strip() for s in selection.split(",") if s.strip())
     twins = DOF_NAMES
     if parse_deck(dict(spec.deck)).periodic_width:
         twins = tuple(d for d in DOF_NAMES if d not in PERIODIC_BREAKING)
+    if not selection:
+        twin_runs = tuple(r + MATCHED for r in spec.runs if r in twins) if spec.matched else ()
+        return tuple(dict.fromkeys(spec.runs + twin_runs))
+    out = tuple(dict.fromkeys(s.strip() for s in selection.split(",") if s.strip()))
     known = RUN_NAMES + (tuple(d + MATCHED for d in twins) if spec.matched else ())
     for r in out:
         if r not in known:
             raise ConfigError("--runs", f"unknown run {r!r}; use any of {', '.join(known)}")
-    if spec.matched:
-        out = tuple(dict.fromkeys(out + tuple(r + MATCHED for r in out if r in twins)))
     return out
 
 

@@ -152,7 +152,7 @@ def test_imposed_what_if_motion():
 
 
 def test_matched_what_ifs_beside_the_stage1_runs():
-    """``imposed: matched``: every selected single-DOF run gets a twin <dof>_matched driven by that
+    """``imposed: matched``: every single-DOF run of the study gets a twin <dof>_matched driven by that
     DOF alone at stage 1's frequency; its peak acceleration equals the coupled motion's at the deck
     centre (translations) or the deck's outer corners (rotations)."""
     from pipeline import study as S
@@ -162,7 +162,9 @@ def test_matched_what_ifs_beside_the_stage1_runs():
     cfg["imposed"] = "matched"
     s1 = S.run_stage1(cfg)
     spec = S.parse_stage2(cfg, ROOT / "studies")
-    assert S.select_runs(spec, "x,rz,coupled") == ("x", "rz", "coupled", "x_matched", "rz_matched")
+    assert S.select_runs(spec, None) == spec.runs + tuple(d + "_matched" for d in S.DOF_NAMES)
+    assert S.select_runs(spec, "x,rz,coupled") == ("x", "rz", "coupled")   # --runs: exactly these
+    assert S.select_runs(spec, "rz_matched,x") == ("rz_matched", "x")
     imposed = S.matched_what_ifs(spec, s1.motion)
     coupled = S.run_motion(s1.motion, "coupled", spec.centre_of_mass)
     centre = np.zeros((1, 3))
