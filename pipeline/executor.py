@@ -295,27 +295,28 @@ def _run_local(pending: list[Job], n: int, note: Callable[[JobResult], None]) ->
     run does its own ti.init with nothing left over; the same on every Python version, where
     a shared pool's ``max_tasks_per_child`` needs Python 3.11)."""
     import multiprocessing
+    import time
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = multiprocessing.get_context("spawn")
-    queue, running = list(pending), {}   # future -> (job, its pool)
+    queue, running = list(pending), {}   # future -> (job, its pool, start time)
     try:
         while queue or running:
             while queue and len(running) < n:
                 job = queue.pop(0)
                 pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx)
-                running[pool.submit(execute, job)] = (job, pool)
+                running[pool.submit(execute, job)] = (job, pool, time.monotonic())
             done, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for fut in done:
-                job, pool = running.pop(fut)
+                job, pool, start = running.pop(fut)
                 pool.shutdown(wait=True)
                 try:
                     note(fut.result())
                 except Exception as exc:  # the worker process itself died (killed, out of memory)
-                    note(JobResult(job.name, "failed", job.folder, None, 0.0,
+                    note(JobResult(job.name, "failed", job.folder, None, time.monotonic() - start,
                                    f"worker lost: {type(exc).__name__}: {exc}"))
     finally:
-        for _, pool in running.values():   # interrupted (Ctrl-C): queued jobs do not start
+        for _, pool, _ in running.values():   # interrupted (Ctrl-C): queued jobs do not start
             pool.shutdown(wait=False, cancel_futures=True)
 
 

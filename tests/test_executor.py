@@ -139,6 +139,7 @@ def test_lost_worker_is_named_and_others_finish(tmp_path):
     res = run_jobs(jobs, workers=1, raise_on_failure=False)   # one at a time: the pool survives the loss
     assert [r.status for r in res] == ["failed", "done"]
     assert res[0].error.startswith("worker lost: BrokenProcessPool")
+    assert res[0].wall_s > 0.0   # the time until the loss, not a placeholder
     assert "worker process was lost" in (tmp_path / "lost" / FAILED).read_text()
 
 
