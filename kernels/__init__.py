@@ -52,7 +52,8 @@ def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None, quick_com
     Notes
     -----
     Default float is f64: an all-f32 build saves 3 % of a step on the standard bench bed
-    (docs/benchmarks.md, "Precision"), and f32 positions lose a 1e-6 m overlap on a 1.5 m deck. Call ``ti.reset()`` before re-initialising.
+    (docs/benchmarks.md, "Precision"), and f32 positions lose a 1e-6 m overlap on a 1.5 m
+    deck. Call ``ti.reset()`` before re-initialising.
 
     Fast math is off: with it, LLVM may reassociate and contract floating-point operations
     differently in differently shaped loops, so the one-launch and the per-step paths of
