@@ -1,8 +1,8 @@
 # TLIVS quick study: the default study (README, command 1). Stage 1 = studies/tlivs.yaml exactly (copied
 # below, unchanged); stage 2 is a SCALED-DOWN DEM of [TLIVS]'s screen, sized so that eta -- the ginseng
 # screened out over the discharge end over the ginseng fed ([TLIVS] Eq. 57) -- is measured once it has
-# levelled off, and so that all its runs, three seeds of each, finish within 15 minutes on 2 cores
-# (measured: 11 min 57 s from a clean clone on a fresh home folder; docs/studies/tlivs.md).
+# levelled off for every driven DOF but the slowest, and so that all its runs, three seeds of each,
+# finish within 15 minutes on 2 cores (docs/studies/tlivs.md).
 # What is scaled and why:
 #
 #  * deck: a 0.25 m inclined section (the paper's is 1.5 m), 15 deg, with the horizontal feed section
@@ -17,8 +17,8 @@
 #    0.04 m flat end (the design before) left eta rising at the 7 s cap, where its seed-to-seed scatter
 #    is largest. On a flat section y alone does not convey (a horizontal harmonic motion moves nothing
 #    forward without a throw): with a short flat discharge end, the roots that y brings down the incline
-#    stop on it, which a 1.5 m deck's stream of roots behind them would push off. The flat feed end is
-#    kept: the charge lands on it and the crest, as on the prototype.
+#    stop on it, which a 1.5 m deck's stream of roots behind them would push off. The flat feed end and
+#    its back plate are kept ([TLIVS] Fig. 2), but the charge no longer lands there (below).
 #  * ginseng: 48 multi-sphere tapered roots ([TLIVS]'s multi-ball model; its Table 7 is missing): a
 #    straight tap root, head radius 9 mm and tip radius 3 mm at the mean length of 50 mm ([TLIVS]:
 #    "the average length of ginseng is 50 mm"), 10 overlapping spheres (pipeline/templates.py
@@ -26,12 +26,9 @@
 #    normal size distribution), in 5 size classes, each root scaled geometrically with its length.
 #    0.31 kg, 3.9 kg per metre of width (the paper's batch: 8.8 kg/m over a 6x longer deck); eta moves
 #    in steps of ~1/48.
-#    Why 48 and not 24 (the design before): with 24 roots the still deck's eta (the roots that roll off
-#    the incline) and y's (the roots left on the flat feed end) scattered so that y's difference from
-#    the still deck was not resolved with three seeds (+0.46, adjusted p 0.028). With 48, most roots
-#    that land on the incline rest on one another there on the still deck (eta 0.04), and y carries
-#    all of them off and all but 6-10 of those on the flat feed end (eta 0.84): resolved
-#    (docs/studies/tlivs.md).
+#    Why 48 and not 24 (an earlier design): with 24 roots the share that rolls off as the charge lands
+#    scattered so that y's difference from the still deck was not resolved with three seeds (+0.46,
+#    adjusted p 0.028); with 48 it is 0.04-0.10 of the roots (docs/studies/tlivs.md).
 #  * CCF: coarse-grained, 3 mm spheres ([TLIVS] used 1 mm) -- still below the 5 mm aperture so they
 #    can pass; 800 of them (2.8 g), a thin layer among the roots. 1 mm spheres would need ~30x more
 #    particles and a 3x smaller step.
@@ -39,14 +36,23 @@
 #    for agricultural DEM (Horabik & Molenda 2016, Biosyst. Eng. 147:206): overlaps stay small and
 #    bulk flow changes little, while the Rayleigh step grows ~ G^-1/2.
 #  * the charge FED over about 1 s (feed.rate 0.32 kg/s in batches every 0.1 s, the species mixed)
-#    from a low box, 0.06-0.16 m over the feed section and the crest (the paper: the mixture falls
-#    by gravity). Dropped all at once from a box up to 0.3 m high (the design before), the pile that
-#    came to rest on the incline of the still deck held in four seeds of six and avalanched off in
-#    two (still-deck eta 0.07-0.11 against 0.36 and 0.53), and the study's differences from it
-#    then hung on which seeds it ran; fed, the still deck's eta is 0.00-0.07 in six seeds
-#    (docs/studies/tlivs.md). Every DOF is compared with it run by run (the runs of one seed share
-#    their charge). Each run until all the ginseng has left the top deck, at most 12 s (the
-#    coupled motion's T90 is 10-12 s); report.eta_at gives every run's eta at 12 s.
+#    from a low box over the UPPER PART OF THE INCLINE, 0.015-0.115 m below the crest and 0.06-0.16 m
+#    above the deck's centre (the paper: the mixture falls by gravity, on to its feed section).
+#    Why there: z and rx convey nothing on a flat plate, and y little, so a root that lands on the
+#    flat feed end stays there; with the charge landing on the flat end and the crest (the design
+#    before), how many roots landed on the flat set z's eta, and its difference from the still deck
+#    was not resolved with three seeds (+0.16, adjusted p 0.13; docs/studies/tlivs.md).
+#  * the DRIVE STARTS AT 2 s (dem.drive_start, growing to full amplitude over dem.drive_ramp
+#    0.1 s): the deck stands still while the charge lands and comes to rest, so the runs of one seed
+#    are one and the same run, bit for bit, until 2 s. The roots that slide and roll off the incline
+#    as they land (0.04-0.10 of them) are then the same in every run of a seed, and cancel from the
+#    paired differences; with the drive running as the charge landed on the incline, that share
+#    scattered by itself (0.04-0.28 on the still deck) and no difference was resolved. It models a
+#    screen started under load.
+#    Every DOF is compared with the still deck run by run. Each run until all the ginseng has left
+#    the top deck, at most 30 s: y and the coupled motion empty the deck by 6-13 s, z brings the
+#    roots down at 4-10 mm/s (0.83-1.00 of them off by 30 s); report.eta_at gives every run's eta
+#    at 30 s.
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
 #    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
 #    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
@@ -189,7 +195,7 @@ spring_design:                        # GB/T 23935-2009 style cylindrical helica
 
 # --- Stage 2 (DEM), scaled as described at the top --------------------------------------------
 dem:
-  duration: 12.0                  # s, the longest a run may last
+  duration: 30.0                  # s, the longest a run may last
   until: {product_fraction: 1.0}  # stop once all the ginseng has left the top deck
   time_step: 1.2e-5               # s = 17 % of the CCF Rayleigh step ([TLIVS]: 5 %); the largest
                                   # step with >= 10 steps per Hertz contact at 6 m/s impacts
@@ -197,6 +203,8 @@ dem:
   check_interval: 0.001           # s, accounting checks (event time resolution)
   checkpoint_interval: 1.0        # s simulated
   threads: 1                      # one run per core
+  drive_start: 2.0                # s: the deck stands still while the charge lands (see the top)
+  drive_ramp: 0.1                 # s: then its motion grows to full amplitude
 materials_file: materials/ginseng_ccf.yaml
 deck:
   material: steel
@@ -212,8 +220,8 @@ deck:
   centre_of_mass: [0, 0, -0.069]  # m: body centre 0.069 m below the inclined section's centre
   bed_height: 0.06                # m, bed layer for the stage-3 distribution measures
 feed:
-  box_min: [-0.04, -0.175, 0.06]  # m, deck frame: over the feed section and the crest
-  box_max: [0.04, -0.075, 0.16]
+  box_min: [-0.04, -0.11, 0.06]   # m, deck frame: over the incline's upper part (it spans
+  box_max: [0.04, -0.01, 0.16]    # y = -0.125 to 0.125 m; the crest is at -0.125)
   seed: 1
   rate: 0.32                      # kg/s: the 0.31 kg charge in about 1 s
   interval: 0.1                   # s between feed batches
@@ -228,5 +236,5 @@ seeds: [1, 2, 3]                  # three charges: the differences from the stil
 report:
   product: ginseng
   fines: ccf
-  eta_at: 12.0                    # s: eta of every run at one time, whatever its stop
-  compare: ["product_recovery_at [-]"]   # the differences table tests eta at 12 s (one Holm family)
+  eta_at: 30.0                    # s: eta of every run at one time, whatever its stop
+  compare: ["product_recovery_at [-]"]   # the differences table tests eta at 30 s (one Holm family)

@@ -12,9 +12,10 @@ ROOT = Path(__file__).resolve().parents[1]
 def tiny_config(**dem):
     cfg = yaml.safe_load((ROOT / "studies" / "tlivs_quick.yaml").read_text())
     cfg["materials_file"] = str(ROOT / "studies" / "materials" / "ginseng_ccf.yaml")
+    for key in ("until", "drive_start", "drive_ramp"):   # the study's; a test asks for its own
+        cfg["dem"].pop(key, None)
     cfg["dem"].update({"duration": 0.15, "output_interval": 0.01, "check_interval": 0.001,
                        "checkpoint_interval": 0.05, "threads": 1, **dem})
-    cfg["dem"].pop("until", None)
     cfg.pop("report", None)
     cfg.pop("seeds", None)   # one charge (feed.seed) unless a test asks for more
     cfg["deck"].update({"length": 0.2, "width": 0.1, "bent": {"feed_length": 0.0, "discharge_length": 0.02},
