@@ -50,9 +50,9 @@
 #    scattered by itself (0.04-0.28 on the still deck) and no difference was resolved. It models a
 #    screen started under load.
 #    Every DOF is compared with the still deck run by run. Each run until all the ginseng has left
-#    the top deck, at most 30 s: y and the coupled motion empty the deck by 6-13 s, z brings the
-#    roots down at 4-10 mm/s (0.83-1.00 of them off by 30 s); report.eta_at gives every run's eta
-#    at 30 s.
+#    the top deck, at most 30 s: y and the coupled motion carry all the ginseng off by 7.5-10.2 s,
+#    z brings the roots down at 4-10 mm/s (0.88-1.00 of them off by 30 s); report.eta_at gives
+#    every run's eta at 30 s (measured: docs/studies/tlivs.md, 12 min 4 s for the study).
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
 #    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
 #    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
