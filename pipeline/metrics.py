@@ -1120,6 +1120,13 @@ class RunMetrics:
         """eta(t) and the fines' passage curve (:func:`curves`)."""
         return curves(self.accounting, *self.roles)
 
+    def known_until(self, column: str = "product_recovery [-]") -> float:
+        """Time [s] up to which ``column`` of :attr:`curves` is known: the run's end, or for ever
+        (inf) where it can no longer change -- the top deck empty, the bed at rest on a still
+        deck, and for eta also all the product of the feed plan fed and gone from the top deck."""
+        final = self.stop in FINAL or (column == "product_recovery [-]" and self.product_settled)
+        return math.inf if final else self.accounting.t_end
+
     def row(self) -> dict:
         """One row of the efficiency table."""
         s, acc = self.separation, self.accounting
@@ -1138,7 +1145,7 @@ class RunMetrics:
                "fines_passage_rate [1/s]": passage_hazard(acc, fines, self.window)}
         if self.eta_at is not None:   # known after the end only where no product was left to move
             # events are timed to a check: a run that ends within one check of eta_at has reached it
-            ok = self.eta_at <= acc.t_end + self.check_s + 1e-12 or self.stop in FINAL or self.product_settled
+            ok = self.eta_at <= self.known_until() + self.check_s + 1e-12
             row["product_recovery_at [-]"] = (float(outcome_curve(acc, product, "discharged", [self.eta_at])[0])
                                               if ok else float("nan"))
         row.update(self.measures)

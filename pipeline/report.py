@@ -102,6 +102,7 @@ def trajectory_figure(paths: dict[str, np.ndarray], title: str = "") -> plt.Figu
 # the numbers).  Everything below only adds to the stage-1 functions above.
 import base64
 import html as _html
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -465,23 +466,29 @@ def measures_figure(table: pd.DataFrame) -> plt.Figure:
 
 def dof_curves(runs, column: str, points: int = 201) -> pd.DataFrame:
     """One curve per DOF over its seeds: ``column`` of each run's :attr:`RunMetrics.curves`
-    interpolated onto a common grid from 0 to the shortest run of that DOF (runs that stopped
-    early do not say what came later). Columns ``dof, time [s], mean, min, max, n``."""
+    interpolated onto a common grid from 0 to the earliest time up to which every seed's curve is
+    known (:meth:`RunMetrics.known_until`): a run that stopped early says nothing of what came
+    later, unless its measure could no longer change, and then it holds its final value.
+    Columns ``dof, time [s], mean, min, max, n``."""
     frames = []
     by_dof: dict = {}
     for r in runs:
         if not r.shared_with:                    # a copy is the same sample
             label = f"{r.dof} (matched)" if r.drive == MATCHED_DRIVE else r.dof
-            by_dof.setdefault(label, []).append(r.curves)
+            by_dof.setdefault(label, []).append(r)
     for dof in sorted(by_dof, key=lambda d: (RUN_ORDER.index(d.split()[0]) if d.split()[0] in RUN_ORDER
                                              else len(RUN_ORDER), d)):
-        cs = by_dof[dof]
-        grid = np.linspace(0.0, min(c["time [s]"].iloc[-1] for c in cs), points)
-        values = np.array([np.interp(grid, c["time [s]"], c[column]) for c in cs])
+        rs = by_dof[dof]
+        end = min(r.known_until(column) for r in rs)
+        if math.isinf(end):                      # every seed final: as long as the longest run
+            end = max(r.accounting.t_end for r in rs)
+        grid = np.linspace(0.0, end, points)
+        # beyond its last time np.interp holds a curve's last value: a final run's final value
+        values = np.array([np.interp(grid, c["time [s]"], c[column]) for c in (r.curves for r in rs)])
         with np.errstate(all="ignore"):
             frames.append(pd.DataFrame({"dof": dof, "time [s]": grid, "mean": np.nanmean(values, axis=0),
                                         "min": np.nanmin(values, axis=0), "max": np.nanmax(values, axis=0),
-                                        "n": len(cs)}))
+                                        "n": len(rs)}))
     return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
         columns=["dof", "time [s]", "mean", "min", "max", "n"])
 
