@@ -2,6 +2,7 @@
 self-contained HTML page with the PNGs embedded."""
 
 import base64
+import json
 import math
 import re
 
@@ -10,8 +11,9 @@ import pandas as pd
 import pytest
 from scipy import stats
 
+from pipeline import metrics as M
 from pipeline import report
-from synthetic_run import study_case
+from synthetic_run import accounting_case, study_case
 
 SQ = math.sqrt(15 / 16)   # spread of 4 equal lanes over their band, relative to uniform
 
@@ -193,15 +195,11 @@ def test_differences_from_the_still_deck_paired_by_seed_with_holm():
     ref = stats.ttest_ind([0.300, 0.311, 0.322], [0.36, 0.37, 0.38], equal_var=False)
     assert r["test"] == "Welch t" and r["p"] == pytest.approx(ref.pvalue, rel=1e-9)
 
+
 def test_dof_curves_hold_a_final_run_beyond_its_end(tmp_path):
     """Two seeds of one DOF, ending at 2 s and 3 s: the mean eta(t) reaches 3 s only where the
     run that ended at 2 s can no longer change (its top deck empty), holding its final 0.8
     (8 of 10 roots off, tests/synthetic_run.py); otherwise it stops at the shorter run's 2 s."""
-    import json
-
-    from pipeline import metrics as M
-    from synthetic_run import accounting_case
-
     def run(name, longer=False, **meta):
         folder = accounting_case(tmp_path / name)
         if longer:   # the last frame (2 s) again at 3 s: nothing moved in between
@@ -215,8 +213,8 @@ def test_dof_curves_hold_a_final_run_beyond_its_end(tmp_path):
 
     longer = run("b", longer=True)
     assert longer.known_until() == 3.0
-    for stop, end in ((M.EMPTY, 3.0), ("dem.duration (2 s)", 2.0)):
-        shorter = run(stop[:3], stop_reason=stop)
+    for name, stop, end in (("final", M.EMPTY, 3.0), ("cut", "dem.duration (2 s)", 2.0)):
+        shorter = run(name, stop_reason=stop)
         assert shorter.known_until("fines_passage [-]") == (math.inf if stop == M.EMPTY else 2.0)
         c = report.dof_curves([shorter, longer], "product_recovery [-]")
         assert c["time [s]"].iloc[-1] == pytest.approx(end, rel=1e-12)
