@@ -50,9 +50,11 @@
 #    scattered by itself (0.04-0.28 on the still deck) and no difference was resolved. It models a
 #    screen started under load.
 #    Every DOF is compared with the still deck run by run. Each run until all the ginseng has left
-#    the top deck, at most 30 s: y and the coupled motion carry all the ginseng off by 7.5-10.2 s,
-#    z brings the roots down at 4-10 mm/s (0.88-1.00 of them off by 30 s); report.eta_at gives
-#    every run's eta at 30 s (measured: docs/studies/tlivs.md, 12 min 4 s for the study).
+#    the top deck, at most 36 s: y and the coupled motion carry all the ginseng off by 7.5-11 s,
+#    z brings the roots down at 4-10 mm/s, unevenly from seed to seed: by 30 s the slowest of six
+#    seeds had 0.70 of them off, so that three seeds resolved z in only 11 of the 20 triples of six;
+#    by 36 s 0.90-1.00, and every triple resolves it (docs/studies/tlivs.md). report.eta_at gives
+#    every run's eta at 36 s.
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
 #    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
 #    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
@@ -195,7 +197,7 @@ spring_design:                        # GB/T 23935-2009 style cylindrical helica
 
 # --- Stage 2 (DEM), scaled as described at the top --------------------------------------------
 dem:
-  duration: 30.0                  # s, the longest a run may last
+  duration: 36.0                  # s, the longest a run may last
   until: {product_fraction: 1.0}  # stop once all the ginseng has left the top deck
   time_step: 1.2e-5               # s = 17 % of the CCF Rayleigh step ([TLIVS]: 5 %); the largest
                                   # step with >= 10 steps per Hertz contact at 6 m/s impacts
@@ -236,5 +238,5 @@ seeds: [1, 2, 3]                  # three charges: the differences from the stil
 report:
   product: ginseng
   fines: ccf
-  eta_at: 30.0                    # s: eta of every run at one time, whatever its stop
-  compare: ["product_recovery_at [-]"]   # the differences table tests eta at 30 s (one Holm family)
+  eta_at: 36.0                    # s: eta of every run at one time, whatever its stop
+  compare: ["product_recovery_at [-]"]   # the differences table tests eta at 36 s (one Holm family)
