@@ -45,16 +45,16 @@
 #  * the DRIVE STARTS AT 2 s (dem.drive_start, growing to full amplitude over dem.drive_ramp
 #    0.1 s): the deck stands still while the charge lands and comes to rest, so the runs of one seed
 #    are one and the same run, bit for bit, until 2 s. The roots that slide and roll off the incline
-#    as they land (0.04-0.10 of them) are then the same in every run of a seed, and cancel from the
+#    as they land (0-0.10 of them) are then the same in every run of a seed, and cancel from the
 #    paired differences; with the drive running as the charge landed on the incline, that share
 #    scattered by itself (0.04-0.28 on the still deck) and no difference was resolved. It models a
 #    screen started under load.
 #    Every DOF is compared with the still deck run by run. Each run until all the ginseng has left
-#    the top deck, at most 36 s: y and the coupled motion carry all the ginseng off by 7.5-11 s,
-#    z brings the roots down at 4-10 mm/s, unevenly from seed to seed: by 30 s the slowest of six
-#    seeds had 0.70 of them off, so that three seeds resolved z in only 11 of the 20 triples of six;
-#    by 36 s 0.90-1.00, and every triple resolves it (docs/studies/tlivs.md). report.eta_at gives
-#    every run's eta at 36 s.
+#    the top deck, at most 36 s: y and the coupled motion carry the ginseng off by 7.5-11 s (a root
+#    that bounces back on to the flat feed end stays there under y), z brings the roots down at
+#    4-10 mm/s, unevenly from seed to seed: by 30 s the slowest of six seeds had 0.70 of them off,
+#    and three seeds resolved z in only 11 of the 20 triples of six; by 36 s 0.90-1.00 of them, and
+#    every triple resolves it (docs/studies/tlivs.md). report.eta_at gives every run's eta at 36 s.
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
 #    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
 #    rz cannot be driven on a periodic strip anyway (their motion varies across the width). To study
