@@ -28,7 +28,7 @@
 #    in steps of ~1/48.
 #    Why 48 and not 24 (an earlier design): with 24 roots the share that rolls off as the charge lands
 #    scattered so that y's difference from the still deck was not resolved with three seeds (+0.46,
-#    adjusted p 0.028); with 48 it is 0.04-0.10 of the roots (docs/studies/tlivs.md).
+#    adjusted p 0.028); with 48 it is 0-0.10 of the roots (docs/studies/tlivs.md).
 #  * CCF: coarse-grained, 3 mm spheres ([TLIVS] used 1 mm) -- still below the 5 mm aperture so they
 #    can pass; 800 of them (2.8 g), a thin layer among the roots. 1 mm spheres would need ~30x more
 #    particles and a 3x smaller step.
@@ -53,7 +53,7 @@
 #    the top deck, at most 36 s: y and the coupled motion carry the ginseng off by 7.5-11 s (a root
 #    that bounces back on to the flat feed end stays there under y), z brings the roots down at
 #    4-10 mm/s, unevenly from seed to seed: by 30 s the slowest of six seeds had 0.70 of them off,
-#    and three seeds resolved z in only 11 of the 20 triples of six; by 36 s 0.90-1.00 of them, and
+#    and three seeds resolved z in only 11 of the 20 triples of six; by 36 s 0.89-1.00 of them, and
 #    every triple resolves it (docs/studies/tlivs.md). report.eta_at gives every run's eta at 36 s.
 #  * x, ry and rz: stage 1 leaves them still (the machine is symmetric and the exciter's force passes
 #    through the centre of mass), so their three runs share one still-deck run, the reference; ry and
