@@ -1,4 +1,5 @@
-"""The DEM step: contacts (gather, both sides), deck contacts, integration of free spheres.
+"""The DEM step: contacts (each pair once, gathered by both sides), deck contacts, integration
+of free spheres.
 
 Integration contract (shared with the clump and bond kernels, ``kernels/clump.py``,
 ``kernels/bond.py``), one step of length dt:
@@ -13,7 +14,8 @@ Integration contract (shared with the clump and bond kernels, ``kernels/clump.py
 (c)     bond forces of fibres (``body_steps.forces_func``) and ``force_hooks``: callables
         ``hook(engine, t, dt)``, *add* into force/torque.   <-- BOND CALL POINT
 (d)+(e) ``integrate``: semi-implicit Euler for free spheres (body < 0, inv_mass > 0):
-        v += (F/m + g) dt, x += v dt, w += T/I dt. Gravity is applied as an acceleration by each
+        v += (F/m + g) dt, x += v dt, w += T/I dt (without bonds, in the contact loop right
+        after the sphere's sum: no other sum reads it). Gravity is applied as an acceleration by each
         integrator, because the member masses of an overlapping clump do not add up to the
         clump's mass. Spheres with body >= 0 are skipped here:
         clumps (``body_steps.integrate_func``) and ``integrate_hooks`` (``hook(engine, t, dt)``)
@@ -416,36 +418,40 @@ class Engine:
         return f, t, tr
 
     @ti.func
-    def _pair_sweep(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
-                    cohesion: ti.template(), periodic: ti.template()):
-        """Every listed pair once, from its lower-indexed sphere a (entry a -> b): its force on
-        a, torques on a and b and rolling terms into ``buf`` (``touch`` = 0 when all are zero,
-        as for most listed pairs, which are apart), its new history into ``hist``."""
+    def _pair_sweep(self, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
+                    half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
+        """Every listed pair once, from its lower-indexed sphere a (entry a -> b of the half
+        list): its force on a, torques on a and b and rolling terms into ``buf`` (``touch`` = 0
+        when all are zero, as for most listed pairs, which are apart), its new history into
+        ``hist``. Pairs whose sphere a has left the domain are skipped."""
         s = self.state
-        for i in range(n):
-            if s.alive[i]:
-                for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                    j = nbr[k]
-                    if j > i:
-                        hk = hist[k]
-                        # some material pair is cohesive: the JKR law for all (a compile-time choice)
-                        pair = ti.static(self._pair_jkr if cohesion else self._pair)
-                        fa, ta, tb, qa, qb, h = pair(i, j, dt, hk, periodic)
-                        if (h != hk).any():
-                            hist[k] = h
-                        touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
-                                 or (qa != 0.0).any() or (qb != 0.0).any())
-                        buf[k].touch = ti.cast(touch, ti.i32)
-                        if touch:
-                            buf[k].fa = fa
-                            buf[k].ta = ta
-                            buf[k].tb = tb
-                            buf[k].qa = qa
-                            buf[k].qb = qb
+        for c in range(self.nb.n_half[None]):
+            k = half[c].k
+            a = half[c].i
+            if s.alive[a]:
+                hk = hist[k]
+                # some material pair is cohesive: the JKR law for all (a compile-time choice)
+                pair = ti.static(self._pair_jkr if cohesion else self._pair)
+                fa, ta, tb, qa, qb, h = pair(a, nbr[k], dt, hk, periodic)
+                if (h != hk).any():
+                    hist[k] = h
+                touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
+                         or (qa != 0.0).any() or (qb != 0.0).any())
+                buf[k].touch = ti.cast(touch, ti.i32)
+                if touch:
+                    buf[k].fa = fa
+                    buf[k].ta = ta
+                    buf[k].tb = tb
+                    buf[k].qa = qa
+                    buf[k].qb = qb
 
     @ti.func
     def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
-                      cohesion: ti.template(), periodic: ti.template()):
+                      half: ti.template(), integrate: ti.template(), cohesion: ti.template(),
+                      periodic: ti.template()):
+        """Each sphere's force and torque: the pair results of `_pair_sweep` gathered in list
+        order, then the deck contacts; with ``integrate``, the free sphere is then integrated
+        (`_integrate_sphere`)."""
         s = self.state
         g = self.deck
         zero = ti.Vector([0.0, 0.0, 0.0])
@@ -454,28 +460,28 @@ class Engine:
         centre = self.pose_c[None]
         du = self.pose_du[None]
         w_deck = self.pose_w[None]
-        self._pair_sweep(n, dt, nbr, hist, buf, cohesion, periodic)
+        self._pair_sweep(nbr, hist, buf, half, dt, cohesion, periodic)
         for i in range(n):
             F = ti.Vector([0.0, 0.0, 0.0])
             T = ti.Vector([0.0, 0.0, 0.0])
             Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
             n_roll = 0
             if s.alive[i]:
-                # gather each pair's results in list order: side a where i is the lower index,
-                # side b (from the mirror entry) otherwise; the same sums as evaluating the pair
-                # from both sides, in the same order
+                # gather each pair's results in list order: side a where i is the lower index
+                # (the entry is its own mirror), side b from the mirror entry otherwise; the same
+                # sums as evaluating the pair from both sides, in the same order. Only touching
+                # pairs branch on the side.
                 for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                    if nbr[k] > i:
-                        if buf[k].touch:
+                    m = buf[k].mirror
+                    if buf[m].touch:
+                        if m == k:
                             F += buf[k].fa
                             T += buf[k].ta
                             qa = buf[k].qa
                             Tr += qa
                             if qa.norm_sqr() > 0.0:
                                 n_roll += 1
-                    else:
-                        m = buf[k].mirror
-                        if buf[m].touch:
+                        else:
                             F -= buf[m].fa
                             T += buf[m].tb
                             qb = buf[m].qb
@@ -556,6 +562,8 @@ class Engine:
                     Tr = rolling_total(Tr, s.omega[i], s.inv_inertia[i], dt)
             s.force[i] = F
             s.torque[i] = T + Tr
+            if ti.static(integrate):
+                self._integrate_sphere(i, dt)
 
     @ti.func
     def _seam_handover(self, i, pl, slot, shared, old_touch, touch):
@@ -580,52 +588,70 @@ class Engine:
             self.wall_hist[slot, i] = self.wall_hist[src * SLOTS_PER_PLATE, i]
 
     @ti.func
-    def _integrate_loop(self, n, dt):
+    def _record_displacement(self, d):
+        """max_disp2 = max(max_disp2, |d|^2) for a sphere's displacement d [m] since the list
+        build. The atomic (a compare-and-swap loop on an f64, several ns) only where d beats the
+        value read: max_disp2 only grows between builds, so a stale read costs one needless
+        atomic and never a missed maximum."""
+        d2 = d.dot(d)
+        if d2 > self.nb.max_disp2[None]:
+            ti.atomic_max(self.nb.max_disp2[None], d2)
+
+    @ti.func
+    def _integrate_sphere(self, i, dt):
+        """Semi-implicit Euler step of free sphere i from its force and torque; records its
+        displacement since the list build and freezes it below the domain."""
         s = self.state
-        grav = self.grav[None]
-        kill_z = self.kill_z_f[None]
+        if s.alive[i] and s.body[i] < 0 and s.inv_mass[i] > 0.0:
+            v = s.vel[i] + (s.force[i] * s.inv_mass[i] + self.grav[None]) * dt
+            x = s.pos[i] + v * dt
+            s.vel[i] = v
+            s.pos[i] = x
+            s.omega[i] += s.torque[i] * s.inv_inertia[i] * dt
+            self._record_displacement(x - self.nb.x_ref[i])
+            if x.z < self.kill_z_f[None]:
+                s.alive[i] = 0
+                self.frozen[None] += 1
+
+    @ti.func
+    def _integrate_loop(self, n, dt):
         for i in range(n):
-            if s.alive[i] and s.body[i] < 0 and s.inv_mass[i] > 0.0:
-                v = s.vel[i] + (s.force[i] * s.inv_mass[i] + grav) * dt
-                x = s.pos[i] + v * dt
-                s.vel[i] = v
-                s.pos[i] = x
-                s.omega[i] += s.torque[i] * s.inv_inertia[i] * dt
-                d = x - self.nb.x_ref[i]
-                ti.atomic_max(self.nb.max_disp2[None], d.dot(d))
-                if x.z < kill_z:
-                    s.alive[i] = 0
-                    self.frozen[None] += 1
+            self._integrate_sphere(i, dt)
 
     @ti.func
     def _one_step(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
-                  integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
+                  half: ti.template(), integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
                   clumps: ti.template(), periodic: ti.template()):
-        self._contact_loop(n, dt, nbr, hist, buf, cohesion, periodic)
+        # without bonds, each free sphere is integrated as soon as its force is summed: no other
+        # sphere's sum reads its state, and one parallel loop fewer costs less on several threads
+        self._contact_loop(n, dt, nbr, hist, buf, half, ti.static(integrate and not bonds),
+                           cohesion, periodic)
         if ti.static(integrate):
             # the order of the integration contract: (c) bonds, (d)+(e) spheres, then clumps
             # body_steps is read at compile time; it is set once, before the first step that
             # has bonds or clumps (the flags are part of the compiled kernel's key)
             if ti.static(bonds):
                 self.body_steps.forces_func(n, dt)
-            self._integrate_loop(n, dt)
+                self._integrate_loop(n, dt)
             if ti.static(clumps):
                 self.body_steps.integrate_func(dt)
                 self._track_loop(n)
 
     @ti.kernel
     def _step(self, n: ti.i32, dt: ti.f64, row: ti.i32, nbr: ti.template(),
-              hist: ti.template(), buf: ti.template(), integrate: ti.template(), cohesion: ti.template(),
-              bonds: ti.template(), clumps: ti.template(), periodic: ti.template()) -> ti.f64:
+              hist: ti.template(), buf: ti.template(), half: ti.template(), integrate: ti.template(),
+              cohesion: ti.template(), bonds: ti.template(), clumps: ti.template(),
+              periodic: ti.template()) -> ti.f64:
         """One step with the deck pose of row ``row`` of the pose table (parallel loops)."""
         self._pose_row(row)  # serial part, once per step
-        self._one_step(n, dt, nbr, hist, buf, integrate, cohesion, bonds, clumps, periodic)
+        self._one_step(n, dt, nbr, hist, buf, half, integrate, cohesion, bonds, clumps, periodic)
         return self.nb.max_disp2[None]
 
     @ti.kernel
     def _steps(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32, disp_limit: ti.f64,
-               nbr: ti.template(), hist: ti.template(), buf: ti.template(), cohesion: ti.template(),
-               bonds: ti.template(), clumps: ti.template(), periodic: ti.template()) -> ti.i32:
+               nbr: ti.template(), hist: ti.template(), buf: ti.template(), half: ti.template(),
+               cohesion: ti.template(), bonds: ti.template(), clumps: ti.template(),
+               periodic: ti.template()) -> ti.i32:
         """Up to ``count`` steps in one launch, on one thread, poses from rows row0, row0 + 1, ...
         Stops after the step whose largest displacement since the list build reaches the Verlet
         limit (2 |d|max >= disp_limit, the host's test in `advance`) or that broke a bond.
@@ -637,7 +663,7 @@ class Engine:
         ti.loop_config(serialize=True)
         for k in range(count):
             self._pose_row(row0 + k)
-            self._one_step(n, dt, nbr, hist, buf, True, cohesion, bonds, clumps, periodic)
+            self._one_step(n, dt, nbr, hist, buf, half, True, cohesion, bonds, clumps, periodic)
             done = k + 1
             if 2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit:
                 break
@@ -715,8 +741,7 @@ class Engine:
         s = self.state
         for i in range(n):
             if s.alive[i] and s.body[i] >= 0:
-                d = s.pos[i] - self.nb.x_ref[i]
-                ti.atomic_max(self.nb.max_disp2[None], d.dot(d))
+                self._record_displacement(s.pos[i] - self.nb.x_ref[i])
 
     @ti.kernel
     def _track_members(self, n: ti.i32) -> ti.f64:
@@ -859,7 +884,7 @@ class Engine:
                 ahead = np.flatnonzero(travel[row:] >= half_skin)
                 count = int(ahead[0]) if len(ahead) else len(block) - row
                 done = self._steps(n, dt, row, count, disp_limit, self.nb.nbr, self.nb.hist,
-                                   self.nb.buf, *flags)
+                                   self.nb.buf, self.nb.half, *flags)
                 self._disp2 = self.nb.max_disp2[None]
                 for hook in self.step_hooks:
                     hook(self, t + (row + done - 1) * dt, dt)
@@ -876,7 +901,8 @@ class Engine:
         n = self.state.n
         bodies = self.body_steps
         t0 = self._tic()
-        d2 = self._step(n, dt, row, self.nb.nbr, self.nb.hist, self.nb.buf, fused, *flags)
+        d2 = self._step(n, dt, row, self.nb.nbr, self.nb.hist, self.nb.buf, self.nb.half, fused,
+                        *flags)
         self._toc("contacts", t0)
         if not fused:
             t0 = self._tic()

@@ -12,7 +12,8 @@ Built every few steps (when some sphere has moved more than half the skin since 
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: the contact
    loop gathers each pair from both sides, no float atomics), prefix-sum them into CSR offsets;
    each entry i -> j with j < i gets its mirror, the entry j -> i: the step evaluates a pair
-   once, from its lower-indexed sphere, which also keeps the pair's tangential history;
+   once, from its lower-indexed sphere, which also keeps the pair's tangential history; those
+   entries also form the half list that the step loops over;
    if the total exceeds the capacity an overflow flag is set and nothing is written: the host
    grows the storage and rebuilds (never a silent truncation);
 4. fill the list, carrying the tangential history of pairs that were already listed.
@@ -375,10 +376,13 @@ class Neighbours:
         self.small_radius_f[None] = self.small_radius
         self.perm = ti.field(ti.i32, shape=cap)
         self.nbr_count = ti.field(ti.i32, shape=cap)
+        self.half_count = ti.field(ti.i32, shape=cap)   # per sphere: entries with j > i
+        self.half_off = ti.field(ti.i32, shape=cap + 1)
         self.off = ti.field(ti.i32, shape=cap + 1)
         self.old_off = ti.field(ti.i32, shape=cap + 1)
         self.x_ref = ti.Vector.field(3, ti.f64, shape=cap)
         self.max_disp2 = ti.field(ti.f64, shape=())
+        self.n_half = ti.field(ti.i32, shape=())     # pairs in the half list
         self.overflow = ti.field(ti.i32, shape=())
         self.total = ti.field(ti.i32, shape=())
         self.n_pairs = 0  # host copy of the live list length
@@ -398,6 +402,11 @@ class Neighbours:
         self.buf = ti.Struct.field({"fa": vec3, "ta": vec3, "tb": vec3, "qa": vec3, "qb": vec3,
                                     "touch": ti.i32, "mirror": ti.i32}, shape=pair_capacity,
                                    layout=ti.Layout.SOA)
+        # the half list: positions c < n_half hold one entry k (i -> j, j > i) of each pair and
+        # its sphere i, so the step visits each pair once in one flat loop, without testing
+        # j > i entry by entry (a branch that mispredicts about half the time)
+        self.half = ti.Struct.field({"k": ti.i32, "i": ti.i32}, shape=pair_capacity,
+                                    layout=ti.Layout.SOA)
         self.old_nbr = ti.field(ti.i32, shape=pair_capacity)
         self.old_hist = ti.Vector.field(3, ti.f64, shape=pair_capacity)
         self.n_pairs = 0
@@ -453,13 +462,15 @@ class Neighbours:
                 k = self.off[i] + cnt
                 if ti.static(write) and k < ti.static(nbr.shape[0]):   # (past it: counted only)
                     nbr[k] = j
-                    # the history is kept in the lower-indexed sphere's entry (kernels.engine)
+                    # the history is kept in the lower-indexed sphere's entry (kernels.engine),
+                    # now and at the last build: only that entry looks it up, the other stays 0
                     h = ti.Vector([0.0, 0.0, 0.0])
-                    oa = ti.min(self.perm[i], self.perm[j])
-                    ob = ti.max(self.perm[i], self.perm[j])
-                    for q in range(self.old_off[oa], self.old_off[oa + 1]):
-                        if old_nbr[q] == ob:
-                            h = old_hist[q]
+                    if j > i:
+                        oa = ti.min(self.perm[i], self.perm[j])
+                        ob = ti.max(self.perm[i], self.perm[j])
+                        for q in range(self.old_off[oa], self.old_off[oa + 1]):
+                            if old_nbr[q] == ob:
+                                h = old_hist[q]
                     hist[k] = h
                 cnt += 1
         return cnt
@@ -521,8 +532,9 @@ class Neighbours:
 
     @ti.kernel
     def _count_fill(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
-                    old_hist: ti.template(), buf: ti.template(), periodic: ti.template(),
-                    two_level: ti.template(), identity: ti.template()) -> ti.i32:
+                    old_hist: ti.template(), buf: ti.template(), half: ti.template(),
+                    periodic: ti.template(), two_level: ti.template(),
+                    identity: ti.template()) -> ti.i32:
         """`_count` and `_fill` in one scan, on one thread: sphere i's entries start where
         i - 1's ended, so each candidate is examined once, not twice. The same list, in the same
         order. Returns the entries needed; if they exceed the storage, the list is incomplete
@@ -545,13 +557,13 @@ class Neighbours:
         self.overflow[None] = ti.cast(total > ti.static(nbr.shape[0]), ti.i32)
         if total <= ti.static(nbr.shape[0]):
             self.max_disp2[None] = 0.0
-            self._mirror_loop(n, nbr, buf)
+            self._mirror_loop(n, nbr, buf, half)
         return total
 
     @ti.kernel
     def _fill(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
-              old_hist: ti.template(), buf: ti.template(), periodic: ti.template(),
-              two_level: ti.template()):
+              old_hist: ti.template(), buf: ti.template(), half: ti.template(),
+              periodic: ti.template(), two_level: ti.template()):
         """Write the list counted by `_count`, then index its mirrors (one launch: the second
         loop starts when the first has finished)."""
         ti.loop_config(serialize=LOOPS.serial)
@@ -560,26 +572,44 @@ class Neighbours:
                 self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.x_ref[i] = self.state.pos[i]
         self.max_disp2[None] = 0.0
-        self._mirror_loop(n, nbr, buf)
+        self._mirror_loop(n, nbr, buf, half)
 
     @ti.kernel
-    def _mirror(self, n: ti.i32, nbr: ti.template(), buf: ti.template()):
-        self._mirror_loop(n, nbr, buf)
+    def _mirror(self, n: ti.i32, nbr: ti.template(), buf: ti.template(), half: ti.template()):
+        self._mirror_loop(n, nbr, buf, half)
 
     @ti.func
-    def _mirror_loop(self, n, nbr: ti.template(), buf: ti.template()):
+    def _mirror_loop(self, n, nbr: ti.template(), buf: ti.template(), half: ti.template()):
         """buf[k].mirror: for entry k (i -> j) with j < i, the entry j -> i (the list holds
-        every pair from both sides)."""
+        every pair from both sides); for j > i, k itself. Then the half list (``half``,
+        ``n_half``): the entries with j > i in list order, placed by a count and a prefix sum
+        (no atomics, so the same list for any thread count)."""
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
+            count = 0
             for k in range(self.off[i], self.off[i + 1]):
                 j = nbr[k]
-                m = -1
+                m = k
                 if j < i:
+                    m = -1
                     for q in range(self.off[j], self.off[j + 1]):
                         if nbr[q] == i:
                             m = q
+                else:
+                    count += 1
                 buf[k].mirror = m
+            self.half_count[i] = count
+        exclusive_scan(self.half_count, self.half_off, n, self.grid.chunk_sum, self.grid.chunk_off,
+                       self.grid.parallel)
+        ti.loop_config(serialize=LOOPS.serial)
+        for i in range(n):
+            c = self.half_off[i]
+            for k in range(self.off[i], self.off[i + 1]):
+                if nbr[k] > i:
+                    half[c].k = k
+                    half[c].i = i
+                    c += 1
+        self.n_half[None] = self.half_off[n]
 
     # ------------------------------------------------------------------- host
     def fields(self):
@@ -602,13 +632,14 @@ class Neighbours:
         too small; the caller grows it (`grow`) and calls again."""
         n = self.state.n
         if LOOPS.serial:   # one scan (`_count_fill`)
-            total = self._count_fill(n, *self.fields(), self.buf, self.periodic, self.two_level,
-                                     not resorted)
+            total = self._count_fill(n, *self.fields(), self.buf, self.half, self.periodic,
+                                     self.two_level, not resorted)
         else:
             total = self._count(n, self.pair_capacity, *self.fields(), self.periodic, self.two_level,
                                 not resorted)
             if total <= self.pair_capacity:
-                self._fill(n, *self.fields(), self.buf, self.periodic, self.two_level)   # and the mirrors
+                self._fill(n, *self.fields(), self.buf, self.half, self.periodic,
+                           self.two_level)   # and the mirrors
         if total > self.pair_capacity:
             return False, total
         self.n_pairs = total
@@ -618,7 +649,7 @@ class Neighbours:
     def index_mirrors(self):
         """Find every entry's mirror (after a build, or after the list was put back from a
         checkpoint)."""
-        self._mirror(self.state.n, self.nbr, self.buf)
+        self._mirror(self.state.n, self.nbr, self.buf, self.half)
 
     def needs_rebuild(self):
         """True when some sphere moved more than half the skin since the last build."""
