@@ -45,6 +45,8 @@ from kernels import LOOPS
 
 
 SCAN_CHUNK = 256   # entries one thread adds up in the parallel prefix sum
+KEPT = 32          # neighbours per sphere that the counting pass keeps for the fill
+FILL, KEEP = 0, 1     # what a candidate scan does with the neighbours it finds
 
 
 def parallel_scans_default() -> bool:
@@ -376,6 +378,7 @@ class Neighbours:
         self.small_radius_f[None] = self.small_radius
         self.perm = ti.field(ti.i32, shape=cap)
         self.nbr_count = ti.field(ti.i32, shape=cap)
+        self.kept = ti.field(ti.i32, shape=cap * KEPT)   # the counting pass's finds (`_fill`)
         self.half_count = ti.field(ti.i32, shape=cap)   # per sphere: entries with j > i
         self.half_off = ti.field(ti.i32, shape=cap + 1)
         self.off = ti.field(ti.i32, shape=cap + 1)
@@ -450,7 +453,9 @@ class Neighbours:
     def _consider(self, i, j, cnt, write: ti.template(), nbr: ti.template(), hist: ti.template(),
                   old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template()):
         """List candidate j of sphere i if it lies within r_i + r_j + skin and may touch;
-        returns the count of i's listed neighbours so far (entry off[i] + cnt is written)."""
+        returns the count of i's listed neighbours so far. ``write``: FILL writes entry
+        off[i] + cnt (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept`` (its
+        first KEPT neighbours: the fill copies them instead of scanning again)."""
         s = self.state
         if j != i:
             cut = s.radius[i] + s.radius[j] + self.skin_f[None]
@@ -459,21 +464,31 @@ class Neighbours:
                 r = min_image(r, self.period_f[None], self.inv_period_f[None])
             if r.dot(r) < cut * cut and not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j],
                                                       s.link[i], s.link[j]):
-                k = self.off[i] + cnt
-                if ti.static(write) and k < ti.static(nbr.shape[0]):   # (past it: counted only)
-                    nbr[k] = j
-                    # the history is kept in the lower-indexed sphere's entry (kernels.engine),
-                    # now and at the last build: only that entry looks it up, the other stays 0
-                    h = ti.Vector([0.0, 0.0, 0.0])
-                    if j > i:
-                        oa = ti.min(self.perm[i], self.perm[j])
-                        ob = ti.max(self.perm[i], self.perm[j])
-                        for q in range(self.old_off[oa], self.old_off[oa + 1]):
-                            if old_nbr[q] == ob:
-                                h = old_hist[q]
-                    hist[k] = h
+                if ti.static(write == FILL):
+                    self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
+                if ti.static(write == KEEP):
+                    if cnt < KEPT:
+                        self.kept[i * KEPT + cnt] = j
                 cnt += 1
         return cnt
+
+    @ti.func
+    def _list_entry(self, i, j, cnt, nbr: ti.template(), hist: ti.template(),
+                    old_nbr: ti.template(), old_hist: ti.template()):
+        """Write entry off[i] + cnt (i -> j) and its history (past the storage: nothing)."""
+        k = self.off[i] + cnt
+        if k < ti.static(nbr.shape[0]):
+            nbr[k] = j
+            # the history is kept in the lower-indexed sphere's entry (kernels.engine), now
+            # and at the last build: only that entry looks it up, the other stays 0
+            h = ti.Vector([0.0, 0.0, 0.0])
+            if j > i:
+                oa = ti.min(self.perm[i], self.perm[j])
+                ob = ti.max(self.perm[i], self.perm[j])
+                for q in range(self.old_off[oa], self.old_off[oa + 1]):
+                    if old_nbr[q] == ob:
+                        h = old_hist[q]
+            hist[k] = h
 
     @ti.func
     def _scan_grid(self, grid: ti.template(), i, large_only, cnt, write: ti.template(),
@@ -520,7 +535,7 @@ class Neighbours:
         for i in range(n):
             c = 0
             if self.state.alive[i]:
-                c = self._scan_neighbours(i, False, nbr, hist, old_nbr, old_hist, periodic, two_level)
+                c = self._scan_neighbours(i, KEEP, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.nbr_count[i] = c
         exclusive_scan(self.nbr_count, self.off, n, self.grid.chunk_sum, self.grid.chunk_off,
                        self.grid.parallel)
@@ -548,7 +563,7 @@ class Neighbours:
         for i in range(n):
             c = 0
             if self.state.alive[i]:
-                c = self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
+                c = self._scan_neighbours(i, FILL, nbr, hist, old_nbr, old_hist, periodic, two_level)
             self.nbr_count[i] = c
             self.off[i + 1] = self.off[i] + c
             self.x_ref[i] = self.state.pos[i]
@@ -565,11 +580,19 @@ class Neighbours:
               old_hist: ti.template(), buf: ti.template(), half: ti.template(),
               periodic: ti.template(), two_level: ti.template()):
         """Write the list counted by `_count`, then index its mirrors (one launch: the second
-        loop starts when the first has finished)."""
+        loop starts when the first has finished). A sphere's neighbours come from ``kept``, in
+        the order of the scan, unless it has more than KEPT: then it scans again."""
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             if self.state.alive[i]:
-                self._scan_neighbours(i, True, nbr, hist, old_nbr, old_hist, periodic, two_level)
+                c = self.nbr_count[i]
+                if c <= KEPT:
+                    for q in range(c):
+                        self._list_entry(i, self.kept[i * KEPT + q], q, nbr, hist, old_nbr,
+                                         old_hist)
+                else:
+                    self._scan_neighbours(i, FILL, nbr, hist, old_nbr, old_hist, periodic,
+                                          two_level)
             self.x_ref[i] = self.state.pos[i]
         self.max_disp2[None] = 0.0
         self._mirror_loop(n, nbr, buf, half)

@@ -207,18 +207,18 @@ def test_two_level_list_matches_brute_force(taichi, period):
     assert near[:n_s, :n_s].sum() > 200 and near[:n_s, n_s:].sum() > 50   # both kinds of pair
 
 
-def cloud_lists(parallel, period=0.0):
+def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
     """A bidisperse cloud of 630 spheres (600 of 1.5 mm, 30 of 9 mm; 40 of them dead, indices
-    shuffled) listed by an Engine on the current backend (``parallel``: the list build's path,
+    shuffled) in a box of size ``box`` [m] listed by an Engine on the current backend (``parallel``: the list build's path,
     None = the backend's default): (grid starts, grid spheres, fine starts, fine spheres,
-    offsets, list entries) as arrays."""
+    offsets, list entries, half list) as arrays."""
     from kernels.engine import Engine
     from kernels.neighbour import parallel_scans_default, two_level_split
 
     rng = np.random.default_rng(3)
     n_s, n_l = 600, 30
     n = n_s + n_l
-    pos = rng.uniform(0, 1, (n, 3)) * [0.12, 0.08, 0.04] - [0.06, 0.04, 0.0]
+    pos = rng.uniform(0, 1, (n, 3)) * box - np.array([0.5, 0.5, 0.0]) * box
     rad = np.r_[rng.uniform(0.0013, 0.0017, n_s), rng.uniform(0.008, 0.01, n_l)]
     order = rng.permutation(n)   # index order unlike the spatial one
     alive = np.ones(n, int)
@@ -237,7 +237,29 @@ def cloud_lists(parallel, period=0.0):
     nb = eng.nb
     return [nb.grid.start.to_numpy()[: nb.grid.n_used + 2], nb.grid.spheres.to_numpy()[:n],
             nb.fine.start.to_numpy()[: nb.fine.n_used + 2], nb.fine.spheres.to_numpy()[:n],
-            nb.off.to_numpy()[: n + 1], nb.nbr.to_numpy()[: nb.n_pairs]]
+            nb.off.to_numpy()[: n + 1], nb.nbr.to_numpy()[: nb.n_pairs],
+            nb.half.to_numpy()["k"][: nb.n_half[None]]]
+
+
+def test_two_threads_build_the_one_thread_lists():
+    """On several threads the list is counted, keeping each sphere's first KEPT neighbours,
+    then filled from those, or by a second scan for a sphere with more (the 9 mm spheres of the
+    cloud, packed 8 times denser, have over KEPT): the same offsets, entries and half list as
+    one thread's one scan."""
+    import taichi as ti
+    from kernels import init_taichi
+    from kernels.neighbour import KEPT
+
+    lists = []
+    for threads in (1, 2):
+        init_taichi(threads=threads)
+        try:
+            lists.append(cloud_lists(False, box=(0.06, 0.04, 0.02)))
+        finally:
+            ti.reset()
+    assert np.diff(lists[0][4]).max() > KEPT and np.median(np.diff(lists[0][4])) < KEPT
+    for a, b in zip(*lists):
+        assert np.array_equal(a, b)
 
 
 @pytest.mark.parametrize("period", [0.0, 0.12])
