@@ -15,8 +15,8 @@ Integration contract (shared with the clump and bond kernels, ``kernels/clump.py
         ``hook(engine, t, dt)``, *add* into force/torque.   <-- BOND CALL POINT
 (d)+(e) ``integrate``: semi-implicit Euler for free spheres (body < 0, inv_mass > 0):
         v += (F/m + g) dt, x += v dt, w += T/I dt (without bonds, in the contact loop right
-        after the sphere's sum: no other sum reads it). Gravity is applied as an acceleration by each
-        integrator, because the member masses of an overlapping clump do not add up to the
+        after the sphere's sum: no other sum reads it). Gravity is applied as an acceleration by
+        each integrator, because the member masses of an overlapping clump do not add up to the
         clump's mass. Spheres with body >= 0 are skipped here:
         clumps (``body_steps.integrate_func``) and ``integrate_hooks`` (``hook(engine, t, dt)``)
         gather member forces to the body, integrate it (adding g) and scatter member
@@ -620,8 +620,8 @@ class Engine:
 
     @ti.func
     def _one_step(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
-                  half: ti.template(), integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
-                  clumps: ti.template(), periodic: ti.template()):
+                  half: ti.template(), integrate: ti.template(), cohesion: ti.template(),
+                  bonds: ti.template(), clumps: ti.template(), periodic: ti.template()):
         # without bonds, each free sphere is integrated as soon as its force is summed: no other
         # sphere's sum reads its state, and one parallel loop fewer costs less on several threads
         self._contact_loop(n, dt, nbr, hist, buf, half, ti.static(integrate and not bonds),
