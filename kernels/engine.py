@@ -418,32 +418,49 @@ class Engine:
         return f, t, tr
 
     @ti.func
+    def _within_reach(self, a, b, cohesion: ti.template(), periodic: ti.template()):
+        """True when the pair (a, b) may exert a force: overlapping, or for the JKR law within
+        its reach (the test that `_pair` and `_pair_jkr` make, in the same arithmetic)."""
+        d = self._separation(a, b, periodic)
+        reach = self.state.radius[a] + self.state.radius[b]
+        if ti.static(cohesion):
+            reach += self.reach_f[None]
+        return d.dot(d) < reach * reach
+
+    @ti.func
     def _pair_sweep(self, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                     half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
         """Every listed pair once, from its lower-indexed sphere a (entry a -> b of the half
         list): its force on a, torques on a and b and rolling terms into ``buf`` (``touch`` = 0
         when all are zero, as for most listed pairs, which are apart), its new history into
-        ``hist``. Pairs whose sphere a has left the domain are skipped."""
+        ``hist``. A pair out of reach reads nothing but its flag: a history is nonzero only
+        where ``touch`` is set (after the last step, or by the list build), so only there is it
+        reset. Pairs whose sphere a has left the domain are skipped."""
         s = self.state
         for c in range(self.nb.n_half[None]):
             k = half[c].k
             a = half[c].i
             if s.alive[a]:
-                hk = hist[k]
-                # some material pair is cohesive: the JKR law for all (a compile-time choice)
-                pair = ti.static(self._pair_jkr if cohesion else self._pair)
-                fa, ta, tb, qa, qb, h = pair(a, nbr[k], dt, hk, periodic)
-                if (h != hk).any():
-                    hist[k] = h
-                touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
-                         or (qa != 0.0).any() or (qb != 0.0).any())
-                buf[k].touch = ti.cast(touch, ti.i32)
-                if touch:
-                    buf[k].fa = fa
-                    buf[k].ta = ta
-                    buf[k].tb = tb
-                    buf[k].qa = qa
-                    buf[k].qb = qb
+                b = nbr[k]
+                if self._within_reach(a, b, cohesion, periodic):
+                    hk = hist[k]
+                    # some material pair is cohesive: the JKR law for all (a compile-time choice)
+                    pair = ti.static(self._pair_jkr if cohesion else self._pair)
+                    fa, ta, tb, qa, qb, h = pair(a, b, dt, hk, periodic)
+                    if (h != hk).any():
+                        hist[k] = h
+                    touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
+                             or (qa != 0.0).any() or (qb != 0.0).any())
+                    buf[k].touch = ti.cast(touch, ti.i32)
+                    if touch:
+                        buf[k].fa = fa
+                        buf[k].ta = ta
+                        buf[k].tb = tb
+                        buf[k].qa = qa
+                        buf[k].qb = qb
+                elif buf[k].touch:
+                    buf[k].touch = 0
+                    hist[k] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
     def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),

@@ -572,7 +572,7 @@ class Neighbours:
         self.overflow[None] = ti.cast(total > ti.static(nbr.shape[0]), ti.i32)
         if total <= ti.static(nbr.shape[0]):
             self.max_disp2[None] = 0.0
-            self._mirror_loop(n, nbr, buf, half)
+            self._mirror_loop(n, nbr, hist, buf, half)
         return total
 
     @ti.kernel
@@ -595,18 +595,21 @@ class Neighbours:
                                           two_level)
             self.x_ref[i] = self.state.pos[i]
         self.max_disp2[None] = 0.0
-        self._mirror_loop(n, nbr, buf, half)
+        self._mirror_loop(n, nbr, hist, buf, half)
 
     @ti.kernel
-    def _mirror(self, n: ti.i32, nbr: ti.template(), buf: ti.template(), half: ti.template()):
-        self._mirror_loop(n, nbr, buf, half)
+    def _mirror(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
+                half: ti.template()):
+        self._mirror_loop(n, nbr, hist, buf, half)
 
     @ti.func
-    def _mirror_loop(self, n, nbr: ti.template(), buf: ti.template(), half: ti.template()):
+    def _mirror_loop(self, n, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
+                     half: ti.template()):
         """buf[k].mirror: for entry k (i -> j) with j < i, the entry j -> i (the list holds
         every pair from both sides); for j > i, k itself. Then the half list (``half``,
         ``n_half``): the entries with j > i in list order, placed by a count and a prefix sum
-        (no atomics, so the same list for any thread count)."""
+        (no atomics, so the same list for any thread count), each flagged in ``buf.touch``
+        when it carries a history."""
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             count = 0
@@ -631,6 +634,8 @@ class Neighbours:
                 if nbr[k] > i:
                     half[c].k = k
                     half[c].i = i
+                    # a carried history is flagged, so the step resets it if the pair is apart
+                    buf[k].touch = ti.cast((hist[k] != 0.0).any(), ti.i32)
                     c += 1
         self.n_half[None] = self.half_off[n]
 
@@ -672,7 +677,7 @@ class Neighbours:
     def index_mirrors(self):
         """Find every entry's mirror (after a build, or after the list was put back from a
         checkpoint)."""
-        self._mirror(self.state.n, self.nbr, self.buf, self.half)
+        self._mirror(self.state.n, self.nbr, self.hist, self.buf, self.half)
 
     def needs_rebuild(self):
         """True when some sphere moved more than half the skin since the last build."""
