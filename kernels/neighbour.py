@@ -207,33 +207,40 @@ class CellGrid:
         return (c[0] * dims[1] + c[1]) * dims[2] + c[2]
 
     @ti.func
-    def neighbour_cell(self, c3, d, periodic: ti.template()):
-        """Flat index of the d-th (0..26) cell of the 3x3x3 block around c3, -1 outside."""
-        cc = c3 + ti.Vector([d // 9 - 1, (d // 3) % 3 - 1, d % 3 - 1])
+    def neighbour_row(self, c3, d, periodic: ti.template()):
+        """Flat indices (first, last) of the cells of the d-th (0..8) z-row of the 3x3x3 block
+        around c3, inside the box; last < first when the row is outside. The cells of a z-row
+        are consecutive (z varies fastest in `flat`), so their buckets are one run of
+        ``spheres``, in the order of the 27-cell block."""
+        cx = c3[0] + d // 3 - 1
+        cy = c3[1] + d % 3 - 1
         dims = self.dims[None]
         if ti.static(periodic):
-            cc[0] = cc[0] % dims[0]   # nx >= 3: the three columns are distinct
-        out = -1
-        if (cc >= 0).all() and (cc < dims).all():
-            out = self.flat(cc)
-        return out
+            cx = cx % dims[0]   # nx >= 3: the three columns are distinct
+        first = 0
+        last = -1
+        if cx >= 0 and cx < dims[0] and cy >= 0 and cy < dims[1]:
+            first = self.flat(ti.Vector([cx, cy, ti.max(c3[2] - 1, 0)]))
+            last = self.flat(ti.Vector([cx, cy, ti.min(c3[2] + 1, dims[2] - 1)]))
+        return first, last
 
     def bin(self, n, small_radius, periodic):
         """Counting sort of the live spheres into buckets (`_bin`)."""
         self._bin(n, self.n_used, small_radius, periodic)
 
     @ti.func
-    def bucket_range(self, c, large_only):
-        """[first, end) positions in ``spheres`` of cell c's spheres (its large ones only, with
-        LARGE_SMALL buckets and ``large_only``)."""
-        first = self.start[c]
-        end = self.start[c + 1]
+    def run_range(self, first, last, large_only):
+        """[begin, end) positions in ``spheres`` of the spheres of cells first..last (flat
+        indices, consecutive); with LARGE_SMALL buckets and ``large_only``, the large ones of
+        cell ``first`` only (the caller takes the row's cells one by one)."""
+        begin = self.start[first]
+        end = self.start[last + 1]
         if ti.static(self.layout == LARGE_SMALL):   # buckets 2c (large) and 2c + 1 (small)
-            first = self.start[2 * c]
-            end = self.start[2 * c + 2]
+            begin = self.start[2 * first]
+            end = self.start[2 * last + 2]
             if large_only:
-                end = self.start[2 * c + 1]
-        return first, end
+                end = self.start[2 * first + 1]
+        return begin, end
 
     @ti.kernel
     def _bin(self, n: ti.i32, n_used: ti.i32, small_radius: ti.f64, periodic: ti.template()):
@@ -450,26 +457,31 @@ class Neighbours:
             old_hist[k] = hist[k]
 
     @ti.func
-    def _consider(self, i, j, cnt, write: ti.template(), nbr: ti.template(), hist: ti.template(),
-                  old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template()):
-        """List candidate j of sphere i if it lies within r_i + r_j + skin and may touch;
+    def _consider(self, i, xi, ri, skin, j, cnt, write: ti.template(), nbr: ti.template(),
+                  hist: ti.template(), old_nbr: ti.template(), old_hist: ti.template(),
+                  periodic: ti.template()):
+        """List candidate j of sphere i (at xi, radius ri [m]) if it lies within r_i + r_j + skin
+        and may touch;
         returns the count of i's listed neighbours so far. ``write``: FILL writes entry
         off[i] + cnt (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept`` (its
         first KEPT neighbours: the fill copies them instead of scanning again)."""
         s = self.state
         if j != i:
-            cut = s.radius[i] + s.radius[j] + self.skin_f[None]
-            r = s.pos[i] - s.pos[j]
+            cut = ri + s.radius[j] + skin
+            r = xi - s.pos[j]
             if ti.static(periodic):
                 r = min_image(r, self.period_f[None], self.inv_period_f[None])
-            if r.dot(r) < cut * cut and not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j],
-                                                      s.link[i], s.link[j]):
-                if ti.static(write == FILL):
-                    self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
-                if ti.static(write == KEEP):
-                    if cnt < KEPT:
-                        self.kept[i * KEPT + cnt] = j
-                cnt += 1
+            # nested, not `and`: Taichi evaluates both operands, and the exclusion reads the
+            # cold clump and fibre ids, needed only for the few candidates within reach
+            if r.dot(r) < cut * cut:
+                if not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j], s.link[i],
+                                s.link[j]):
+                    if ti.static(write == FILL):
+                        self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
+                    if ti.static(write == KEEP):
+                        if cnt < KEPT:
+                            self.kept[i * KEPT + cnt] = j
+                    cnt += 1
         return cnt
 
     @ti.func
@@ -495,16 +507,23 @@ class Neighbours:
                    nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
                    old_hist: ti.template(), periodic: ti.template()):
         """`_consider` every sphere of the 27 cells of ``grid`` around sphere i (their large ones
-        only with ``large_only``); returns the count so far."""
-        c3 = grid.cell_of(self.state.pos[i], periodic)
-        # a dynamic loop over the 27 cells (a static unroll multiplies compile time by 27)
-        for d in range(27):
-            c = grid.neighbour_cell(c3, d, periodic)
-            if c >= 0:
-                first, end = grid.bucket_range(c, large_only)
-                for m in range(first, end):
-                    cnt = self._consider(i, grid.spheres[m], cnt, write, nbr, hist, old_nbr, old_hist,
-                                         periodic)
+        only with ``large_only``), in the cells' flat-index order; returns the count so far."""
+        xi = self.state.pos[i]
+        ri = self.state.radius[i]
+        skin = self.skin_f[None]   # hoisted: loaded once per sphere, not per candidate
+        c3 = grid.cell_of(xi, periodic)
+        # a dynamic loop over the 9 z-rows (a static unroll multiplies compile time), each one
+        # run of buckets: a third of the loop overhead of taking the 27 cells one by one
+        for d in range(9):
+            first, last = grid.neighbour_row(c3, d, periodic)
+            pieces = 1   # the whole row at once, unless only its large buckets are wanted
+            if large_only:
+                pieces = last - first + 1
+            for p in range(pieces):
+                begin, end = grid.run_range(first + p, last, large_only)
+                for m in range(begin, end):
+                    cnt = self._consider(i, xi, ri, skin, grid.spheres[m], cnt, write, nbr, hist,
+                                         old_nbr, old_hist, periodic)
         return cnt
 
     @ti.func
