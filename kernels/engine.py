@@ -275,42 +275,32 @@ class Engine:
         return d
 
     @ti.func
-    def _pair(self, a, b, dt, hk, periodic: ti.template()):
+    def _pair(self, a, b, d, dt, hk):
         """Force on a, torques on a and b (tangential force, then rolling resistance: qa, qb),
-        new history, for the pair (a, b) with history hk."""
+        new history, for the overlapping pair (a, b) at separation d = x_a - x_b [m] (the sweep
+        calls it only for pairs within reach, `_within_reach`) with history hk."""
         s = self.state
-        fa = ti.Vector([0.0, 0.0, 0.0])
-        ta = ti.Vector([0.0, 0.0, 0.0])
-        tb = ti.Vector([0.0, 0.0, 0.0])
-        qa = ti.Vector([0.0, 0.0, 0.0])
-        qb = ti.Vector([0.0, 0.0, 0.0])
-        hnew = ti.Vector([0.0, 0.0, 0.0])
-        d = self._separation(a, b, periodic)
         ra = s.radius[a]
         rb = s.radius[b]
-        dist2 = d.dot(d)
         rsum = ra + rb
-        if dist2 < rsum * rsum:
-            dist = ti.sqrt(dist2)
-            delta = rsum - dist
-            n = d / dist
-            ca = ra - 0.5 * delta  # centre to contact point [m]
-            cb = rb - 0.5 * delta
-            wa = s.omega[a]
-            wb = s.omega[b]
-            v_rel = (s.vel[a] - ca * wa.cross(n)) - (s.vel[b] + cb * wb.cross(n))
-            ma, mb = s.mat[a], s.mat[b]
-            r_star = ra * rb / rsum
-            m_star = 1.0 / (s.inv_mass[a] + s.inv_mass[b])
-            m_slip = self._slip_mass(a, b, ca, cb)
-            fn, fn_el, ft, h = hertz_mindlin(delta, n, v_rel, hk, r_star, m_star, m_slip,
-                                             s.E_star[ma, mb], s.G_star[ma, mb], s.beta[ma, mb],
-                                             s.mu[ma, mb], dt, self.opt_clamp[None])
-            hnew = h
-            fa = fn * n + ft
-            ta, tb, qa, qb = self._torques(a, b, n, ft, ca, cb, wa, wb, r_star, s.mu_r[ma, mb],
-                                           fn_el, fn, dt)
-        return fa, ta, tb, qa, qb, hnew
+        dist = ti.sqrt(d.dot(d))
+        delta = rsum - dist
+        n = d / dist
+        ca = ra - 0.5 * delta  # centre to contact point [m]
+        cb = rb - 0.5 * delta
+        wa = s.omega[a]
+        wb = s.omega[b]
+        v_rel = (s.vel[a] - ca * wa.cross(n)) - (s.vel[b] + cb * wb.cross(n))
+        ma, mb = s.mat[a], s.mat[b]
+        r_star = ra * rb / rsum
+        m_star = 1.0 / (s.inv_mass[a] + s.inv_mass[b])
+        m_slip = self._slip_mass(a, b, ca, cb)
+        fn, fn_el, ft, h = hertz_mindlin(delta, n, v_rel, hk, r_star, m_star, m_slip,
+                                         s.E_star[ma, mb], s.G_star[ma, mb], s.beta[ma, mb],
+                                         s.mu[ma, mb], dt, self.opt_clamp[None])
+        ta, tb, qa, qb = self._torques(a, b, n, ft, ca, cb, wa, wb, r_star, s.mu_r[ma, mb],
+                                       fn_el, fn, dt)
+        return fn * n + ft, ta, tb, qa, qb, h
 
     @ti.func
     def _slip_mass(self, a, b, ca, cb):
@@ -344,11 +334,12 @@ class Engine:
         return ta, tb, qa, qb
 
     @ti.func
-    def _pair_jkr(self, a, b, dt, hk, periodic: ti.template()):
+    def _pair_jkr(self, a, b, d, dt, hk):
         """`_pair` when some material pair is cohesive: Hertz-Mindlin with JKR
         (`kernels.contact.jkr_hertz_mindlin`, surface energy gamma of the pair's materials; pairs
-        with gamma = 0 get Hertz-Mindlin from it) down to the gap delta_c. Kept apart from
-        `_pair`, so runs without cohesion compile and compute exactly as before."""
+        with gamma = 0 get Hertz-Mindlin from it) down to the gap delta_c, for a pair within
+        that reach. Kept apart from `_pair`, so runs without cohesion compile and compute
+        exactly as before."""
         s = self.state
         fa = ti.Vector([0.0, 0.0, 0.0])
         ta = ti.Vector([0.0, 0.0, 0.0])
@@ -356,36 +347,32 @@ class Engine:
         qa = ti.Vector([0.0, 0.0, 0.0])
         qb = ti.Vector([0.0, 0.0, 0.0])
         hnew = ti.Vector([0.0, 0.0, 0.0])
-        d = self._separation(a, b, periodic)
         ra = s.radius[a]
         rb = s.radius[b]
-        dist2 = d.dot(d)
         rsum = ra + rb
-        rcut = rsum + self.reach_f[None]
-        if dist2 < rcut * rcut:
-            ma, mb = s.mat[a], s.mat[b]
-            gam = s.gamma[ma, mb]
-            dist = ti.sqrt(dist2)
-            delta = rsum - dist
-            n = d / dist
-            ca = ra - 0.5 * delta  # centre to contact point [m] (beyond the surface in a gap)
-            cb = rb - 0.5 * delta
-            wa = s.omega[a]
-            wb = s.omega[b]
-            v_rel = (s.vel[a] - ca * wa.cross(n)) - (s.vel[b] + cb * wb.cross(n))
-            r_star = ra * rb / rsum
-            m_star = 1.0 / (s.inv_mass[a] + s.inv_mass[b])
-            m_slip = self._slip_mass(a, b, ca, cb)
-            fn, load, ft, h, inside = jkr_hertz_mindlin(
-                delta, n, v_rel, hk, r_star, m_star, m_slip, s.E_star[ma, mb], s.G_star[ma, mb],
-                s.beta[ma, mb], s.mu[ma, mb], gam, dt, self.opt_clamp[None])
-            if inside:
-                hnew = h
-                fa = fn * n + ft
-                # rolling laws take the load F_JKR + 3 pi gamma R* (>= 0), not the net force
-                ta, tb, qa, qb = self._torques(a, b, n, ft, ca, cb, wa, wb, r_star,
-                                               s.mu_r[ma, mb], load,
-                                               fn + 3.0 * math.pi * gam * r_star, dt)
+        ma, mb = s.mat[a], s.mat[b]
+        gam = s.gamma[ma, mb]
+        dist = ti.sqrt(d.dot(d))
+        delta = rsum - dist
+        n = d / dist
+        ca = ra - 0.5 * delta  # centre to contact point [m] (beyond the surface in a gap)
+        cb = rb - 0.5 * delta
+        wa = s.omega[a]
+        wb = s.omega[b]
+        v_rel = (s.vel[a] - ca * wa.cross(n)) - (s.vel[b] + cb * wb.cross(n))
+        r_star = ra * rb / rsum
+        m_star = 1.0 / (s.inv_mass[a] + s.inv_mass[b])
+        m_slip = self._slip_mass(a, b, ca, cb)
+        fn, load, ft, h, inside = jkr_hertz_mindlin(
+            delta, n, v_rel, hk, r_star, m_star, m_slip, s.E_star[ma, mb], s.G_star[ma, mb],
+            s.beta[ma, mb], s.mu[ma, mb], gam, dt, self.opt_clamp[None])
+        if inside:
+            hnew = h
+            fa = fn * n + ft
+            # rolling laws take the load F_JKR + 3 pi gamma R* (>= 0), not the net force
+            ta, tb, qa, qb = self._torques(a, b, n, ft, ca, cb, wa, wb, r_star,
+                                           s.mu_r[ma, mb], load,
+                                           fn + 3.0 * math.pi * gam * r_star, dt)
         return fa, ta, tb, qa, qb, hnew
 
     @ti.func
@@ -418,10 +405,9 @@ class Engine:
         return f, t, tr
 
     @ti.func
-    def _within_reach(self, a, b, cohesion: ti.template(), periodic: ti.template()):
-        """True when the pair (a, b) may exert a force: overlapping, or for the JKR law within
-        its reach (the test that `_pair` and `_pair_jkr` make, in the same arithmetic)."""
-        d = self._separation(a, b, periodic)
+    def _within_reach(self, a, b, d, cohesion: ti.template()):
+        """True when the pair (a, b) at separation d = x_a - x_b [m] may exert a force:
+        overlapping, or for the JKR law within its reach."""
         reach = self.state.radius[a] + self.state.radius[b]
         if ti.static(cohesion):
             reach += self.reach_f[None]
@@ -442,11 +428,12 @@ class Engine:
             a = half[c].i
             if s.alive[a]:
                 b = nbr[k]
-                if self._within_reach(a, b, cohesion, periodic):
+                d = self._separation(a, b, periodic)
+                if self._within_reach(a, b, d, cohesion):
                     hk = hist[k]
                     # some material pair is cohesive: the JKR law for all (a compile-time choice)
                     pair = ti.static(self._pair_jkr if cohesion else self._pair)
-                    fa, ta, tb, qa, qb, h = pair(a, b, dt, hk, periodic)
+                    fa, ta, tb, qa, qb, h = pair(a, b, d, dt, hk)
                     if (h != hk).any():
                         hist[k] = h
                     touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
