@@ -416,9 +416,10 @@ class Engine:
     @ti.func
     def _pair_sweep(self, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                     half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
-        """Every listed pair once, from its lower-indexed sphere a (entry a -> b of the half
-        list): its force on a, torques on a and b and rolling terms into ``buf`` (``touch`` = 0
-        when all are zero, as for most listed pairs, which are apart), its new history into
+        """Every listed pair once, from its lower-indexed sphere a (entry k: a -> b of the half
+        list): each side's results into its own entry of ``buf`` (k: force, torque of the
+        tangential force and rolling torque on a; the mirror b -> a: those on b), with ``touch``
+        set on both when any is nonzero (most listed pairs are apart); the new history into
         ``hist``. A pair out of reach reads nothing but its flag: a history is nonzero only
         where ``touch`` is set (after the last step, or by the list build), so only there is it
         reset. Pairs whose sphere a has left the domain are skipped."""
@@ -438,15 +439,19 @@ class Engine:
                         hist[k] = h
                     touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
                              or (qa != 0.0).any() or (qb != 0.0).any())
+                    m = buf[k].mirror
                     buf[k].touch = ti.cast(touch, ti.i32)
+                    buf[m].touch = ti.cast(touch, ti.i32)
                     if touch:
-                        buf[k].fa = fa
-                        buf[k].ta = ta
-                        buf[k].tb = tb
-                        buf[k].qa = qa
-                        buf[k].qb = qb
+                        buf[k].f = fa
+                        buf[k].t = ta
+                        buf[k].q = qa
+                        buf[m].f = -fa   # the reaction on b (negation is exact)
+                        buf[m].t = tb
+                        buf[m].q = qb
                 elif buf[k].touch:
                     buf[k].touch = 0
+                    buf[buf[k].mirror].touch = 0
                     hist[k] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
@@ -471,27 +476,16 @@ class Engine:
             Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
             n_roll = 0
             if s.alive[i]:
-                # gather each pair's results in list order: side a where i is the lower index
-                # (the entry is its own mirror), side b from the mirror entry otherwise; the same
-                # sums as evaluating the pair from both sides, in the same order. Only touching
-                # pairs branch on the side.
+                # gather i's side of each pair from its own entries, in list order: the same sums
+                # as evaluating the pair from both sides, in the same order
                 for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                    m = buf[k].mirror
-                    if buf[m].touch:
-                        if m == k:
-                            F += buf[k].fa
-                            T += buf[k].ta
-                            qa = buf[k].qa
-                            Tr += qa
-                            if qa.norm_sqr() > 0.0:
-                                n_roll += 1
-                        else:
-                            F -= buf[m].fa
-                            T += buf[m].tb
-                            qb = buf[m].qb
-                            Tr += qb
-                            if qb.norm_sqr() > 0.0:
-                                n_roll += 1
+                    if buf[k].touch:
+                        F += buf[k].f
+                        T += buf[k].t
+                        q = buf[k].q
+                        Tr += q
+                        if q.norm_sqr() > 0.0:
+                            n_roll += 1
                 # deck: plate contacts (2 slots per plate) then walls, in the deck's rest frame;
                 # one loop over slots so the wall-contact law is inlined only once
                 old_touch = self.wall_touch[i]

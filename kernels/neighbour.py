@@ -11,9 +11,10 @@ Built every few steps (when some sphere has moved more than half the skin since 
 2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured);
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: the contact
    loop gathers each pair from both sides, no float atomics), prefix-sum them into CSR offsets;
-   each entry i -> j with j < i gets its mirror, the entry j -> i: the step evaluates a pair
-   once, from its lower-indexed sphere, which also keeps the pair's tangential history; those
-   entries also form the half list that the step loops over;
+   each entry i -> j gets its mirror, the entry j -> i: the step evaluates a pair once, from
+   its lower-indexed sphere, which also keeps the pair's tangential history, and writes each
+   side's results into that side's entry; the lower-indexed entries also form the half list
+   that the step loops over;
    if the total exceeds the capacity an overflow flag is set and nothing is written: the host
    grows the storage and rebuilds (never a silent truncation);
 4. fill the list, carrying the tangential history of pairs that were already listed.
@@ -406,12 +407,12 @@ class Neighbours:
         self.pair_capacity = pair_capacity
         self.nbr = ti.field(ti.i32, shape=pair_capacity)
         self.hist = ti.Vector.field(3, ti.f64, shape=pair_capacity)
-        # per entry: its mirror (the entry of the pair in the other sphere's list) and, for the
-        # entry of the lower-indexed sphere, the pair's results of this step (kernels.engine)
+        # per entry i -> j: its mirror (the entry j -> i) and the pair's results of this step on
+        # sphere i: force f, torque t of the tangential force, rolling torque q, valid where
+        # ``touch`` is set (kernels.engine); both sides are written by the lower-indexed one
         vec3 = ti.types.vector(3, ti.f64)
-        self.buf = ti.Struct.field({"fa": vec3, "ta": vec3, "tb": vec3, "qa": vec3, "qb": vec3,
-                                    "touch": ti.i32, "mirror": ti.i32}, shape=pair_capacity,
-                                   layout=ti.Layout.SOA)
+        self.buf = ti.Struct.field({"f": vec3, "t": vec3, "q": vec3, "touch": ti.i32,
+                                    "mirror": ti.i32}, shape=pair_capacity, layout=ti.Layout.SOA)
         # the half list: positions c < n_half hold one entry k (i -> j, j > i) of each pair and
         # its sphere i, so the step visits each pair once in one flat loop, without testing
         # j > i entry by entry (a branch that mispredicts about half the time)
@@ -624,25 +625,23 @@ class Neighbours:
     @ti.func
     def _mirror_loop(self, n, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                      half: ti.template()):
-        """buf[k].mirror: for entry k (i -> j) with j < i, the entry j -> i (the list holds
-        every pair from both sides); for j > i, k itself. Then the half list (``half``,
-        ``n_half``): the entries with j > i in list order, placed by a count and a prefix sum
-        (no atomics, so the same list for any thread count), each flagged in ``buf.touch``
-        when it carries a history."""
+        """buf[k].mirror: for entry k (i -> j), the entry j -> i (the list holds every pair
+        from both sides; the higher-indexed sphere finds it and writes both). Then the half
+        list (``half``, ``n_half``): the entries with j > i in list order, placed by a count and
+        a prefix sum (no atomics, so the same list for any thread count), each flagged in
+        ``buf.touch`` when it carries a history; the other entries are not flagged."""
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
             count = 0
             for k in range(self.off[i], self.off[i + 1]):
                 j = nbr[k]
-                m = k
                 if j < i:
-                    m = -1
                     for q in range(self.off[j], self.off[j + 1]):
                         if nbr[q] == i:
-                            m = q
+                            buf[k].mirror = q
+                            buf[q].mirror = k   # j's entry: written by this sphere only
                 else:
                     count += 1
-                buf[k].mirror = m
             self.half_count[i] = count
         exclusive_scan(self.half_count, self.half_off, n, self.grid.chunk_sum, self.grid.chunk_off,
                        self.grid.parallel)
@@ -650,11 +649,11 @@ class Neighbours:
         for i in range(n):
             c = self.half_off[i]
             for k in range(self.off[i], self.off[i + 1]):
+                # a carried history is flagged, so the step resets it if the pair is apart
+                buf[k].touch = ti.cast(nbr[k] > i and (hist[k] != 0.0).any(), ti.i32)
                 if nbr[k] > i:
                     half[c].k = k
                     half[c].i = i
-                    # a carried history is flagged, so the step resets it if the pair is apart
-                    buf[k].touch = ti.cast((hist[k] != 0.0).any(), ti.i32)
                     c += 1
         self.n_half[None] = self.half_off[n]
 

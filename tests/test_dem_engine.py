@@ -150,8 +150,8 @@ def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
             want.add((i, j))
     assert got == want
     assert (12, 10) in got or np.linalg.norm(pos[12] - pos[10]) >= 0.005  # |link| = 2 may touch
-    # the half list: each pair once, as its lower-indexed sphere's entry, in list order; every
-    # other entry's mirror is that entry (an entry of the lower-indexed sphere is its own)
+    # the half list: each pair once, as its lower-indexed sphere's entry, in list order; each
+    # entry's mirror is the pair's entry in the other sphere's list
     half = eng.nb.half.to_numpy()
     mirror = eng.nb.buf.to_numpy()["mirror"]
     n_half = eng.nb.n_half[None]
@@ -160,9 +160,9 @@ def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
     lower = nbr[: off[n]] > owner
     assert 2 * n_half == off[n] and np.array_equal(half["k"][:n_half], entries[lower])
     assert np.array_equal(half["i"][:n_half], owner[lower])
-    assert np.array_equal(mirror[entries[lower]], entries[lower])
-    m = mirror[entries[~lower]]
-    assert np.array_equal(owner[m], nbr[entries[~lower]]) and np.array_equal(nbr[m], owner[~lower])
+    m = mirror[entries]
+    assert np.array_equal(owner[m], nbr[entries]) and np.array_equal(nbr[m], owner)
+    assert np.array_equal(mirror[m], entries)
     eng.set_gravity([0, 0, -G])
     eng.step(0.0, 1e-4)
     p = eng.state.pos.to_numpy()[:n]
