@@ -1,6 +1,7 @@
 """Engine-level checks: energy conservation (e = 1, mu = 0), results independent of the thread
 count, spatial re-sort does not change the physics, neighbour-list overflow grows the storage and
-redoes the step, and the list skips clump members and bonded fibre neighbours."""
+redoes the step, the list skips clump members and bonded fibre neighbours, and each pair's two
+list entries hold its two sides' results."""
 
 
 import numpy as np
@@ -239,6 +240,31 @@ def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
             nb.fine.start.to_numpy()[: nb.fine.n_used + 2], nb.fine.spheres.to_numpy()[:n],
             nb.off.to_numpy()[: n + 1], nb.nbr.to_numpy()[: nb.n_pairs],
             nb.half.to_numpy()["k"][: nb.n_half[None]]]
+
+
+def test_each_side_of_a_pair_holds_its_own_results(taichi):
+    """After every step each listed pair's two entries agree: both flagged or neither, and where
+    flagged the higher-indexed side holds exactly minus the other's force. Checked while a dense
+    cloud of beads collides, so contacts begin and end between list builds."""
+    sim = Simulation(bed(count=150, top=0.015))
+    nb = sim.engine.nb
+    touching = ended = 0
+    before = None
+    for _ in range(40):
+        sim.advance(50)
+        buf = nb.buf.to_numpy()
+        k = np.arange(nb.n_pairs)
+        m = buf["mirror"][k]
+        assert np.array_equal(buf["mirror"][m], k)
+        assert np.array_equal(buf["touch"][k], buf["touch"][m])
+        on = np.flatnonzero(buf["touch"][k])
+        assert np.array_equal(buf["f"][m[on]], -buf["f"][on])
+        touching += len(on)
+        flags = buf["touch"][k].astype(bool)
+        if before is not None and nb.builds == before[0]:   # the same list: contacts that ended
+            ended += np.count_nonzero(before[1] & ~flags)
+        before = (nb.builds, flags)
+    assert touching > 0 and ended > 0
 
 
 def test_two_threads_build_the_one_thread_lists():
