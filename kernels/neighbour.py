@@ -462,10 +462,9 @@ class Neighbours:
                   hist: ti.template(), old_nbr: ti.template(), old_hist: ti.template(),
                   periodic: ti.template()):
         """List candidate j of sphere i (at xi, radius ri [m]) if it lies within r_i + r_j + skin
-        and may touch;
-        returns the count of i's listed neighbours so far. ``write``: FILL writes entry
-        off[i] + cnt (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept`` (its
-        first KEPT neighbours: the fill copies them instead of scanning again)."""
+        and may touch; returns the count of i's listed neighbours so far. ``write``: FILL writes
+        entry off[i] + cnt (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept``
+        (its first KEPT neighbours: the fill copies them instead of scanning again)."""
         s = self.state
         if j != i:
             cut = ri + s.radius[j] + skin
@@ -514,7 +513,7 @@ class Neighbours:
         skin = self.skin_f[None]   # hoisted: loaded once per sphere, not per candidate
         c3 = grid.cell_of(xi, periodic)
         # a dynamic loop over the 9 z-rows (a static unroll multiplies compile time), each one
-        # run of buckets: a third of the loop overhead of taking the 27 cells one by one
+        # run of buckets: 9 iterations of the loop, not 27
         for d in range(9):
             first, last = grid.neighbour_row(c3, d, periodic)
             pieces = 1   # the whole row at once, unless only its large buckets are wanted
