@@ -171,6 +171,31 @@ def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
     assert np.all(p[4:, 2] < pos[4:, 2])           # free spheres fall
 
 
+def test_each_side_of_a_pair_holds_its_own_results(taichi):
+    """After every step each listed pair's two entries agree: both flagged or neither, and where
+    flagged the higher-indexed side holds exactly minus the other's force. Checked while a dense
+    cloud of beads collides, so contacts begin and end between list builds."""
+    sim = Simulation(bed(count=150, top=0.015))
+    nb = sim.engine.nb
+    touching = ended = 0
+    before = None
+    for _ in range(40):
+        sim.advance(50)
+        buf = nb.buf.to_numpy()
+        k = np.arange(nb.n_pairs)
+        m = buf["mirror"][k]
+        assert np.array_equal(buf["mirror"][m], k)
+        assert np.array_equal(buf["touch"][k], buf["touch"][m])
+        on = np.flatnonzero(buf["touch"][k])
+        assert np.array_equal(buf["f"][m[on]], -buf["f"][on])
+        touching += len(on)
+        flags = buf["touch"][k].astype(bool)
+        if before is not None and nb.builds == before[0]:   # the same list: contacts that ended
+            ended += np.count_nonzero(before[1] & ~flags)
+        before = (nb.builds, flags)
+    assert touching > 0 and ended > 0
+
+
 @pytest.mark.parametrize("period", [0.0, 0.12])
 def test_two_level_list_matches_brute_force(taichi, period):
     """A bidisperse cloud (1.5 mm spheres among 10 mm ones), with and without a periodic
@@ -210,9 +235,9 @@ def test_two_level_list_matches_brute_force(taichi, period):
 
 def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
     """A bidisperse cloud of 630 spheres (600 of 1.5 mm, 30 of 9 mm; 40 of them dead, indices
-    shuffled) in a box of size ``box`` [m] listed by an Engine on the current backend (``parallel``: the list build's path,
-    None = the backend's default): (grid starts, grid spheres, fine starts, fine spheres,
-    offsets, list entries, half list) as arrays."""
+    shuffled) in a box of size ``box`` [m], listed by an Engine on the current backend
+    (``parallel``: the list build's path, None = the backend's default): (grid starts, grid
+    spheres, fine starts, fine spheres, offsets, list entries, half list) as arrays."""
     from kernels.engine import Engine
     from kernels.neighbour import parallel_scans_default, two_level_split
 
@@ -240,31 +265,6 @@ def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
             nb.fine.start.to_numpy()[: nb.fine.n_used + 2], nb.fine.spheres.to_numpy()[:n],
             nb.off.to_numpy()[: n + 1], nb.nbr.to_numpy()[: nb.n_pairs],
             nb.half.to_numpy()["k"][: nb.n_half[None]]]
-
-
-def test_each_side_of_a_pair_holds_its_own_results(taichi):
-    """After every step each listed pair's two entries agree: both flagged or neither, and where
-    flagged the higher-indexed side holds exactly minus the other's force. Checked while a dense
-    cloud of beads collides, so contacts begin and end between list builds."""
-    sim = Simulation(bed(count=150, top=0.015))
-    nb = sim.engine.nb
-    touching = ended = 0
-    before = None
-    for _ in range(40):
-        sim.advance(50)
-        buf = nb.buf.to_numpy()
-        k = np.arange(nb.n_pairs)
-        m = buf["mirror"][k]
-        assert np.array_equal(buf["mirror"][m], k)
-        assert np.array_equal(buf["touch"][k], buf["touch"][m])
-        on = np.flatnonzero(buf["touch"][k])
-        assert np.array_equal(buf["f"][m[on]], -buf["f"][on])
-        touching += len(on)
-        flags = buf["touch"][k].astype(bool)
-        if before is not None and nb.builds == before[0]:   # the same list: contacts that ended
-            ended += np.count_nonzero(before[1] & ~flags)
-        before = (nb.builds, flags)
-    assert touching > 0 and ended > 0
 
 
 def test_two_threads_build_the_one_thread_lists():
