@@ -437,11 +437,11 @@ class Engine:
                     fa, ta, tb, qa, qb, h = pair(a, b, d, dt, hk)
                     if (h != hk).any():
                         hist[k] = h
-                    touch = ((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
-                             or (qa != 0.0).any() or (qb != 0.0).any())
+                    touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
+                                    or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
                     m = buf[k].mirror
-                    buf[k].touch = ti.cast(touch, ti.i32)
-                    buf[m].touch = ti.cast(touch, ti.i32)
+                    buf[k].touch = touch
+                    buf[m].touch = touch
                     if touch:
                         buf[k].f = fa
                         buf[k].t = ta
@@ -637,9 +637,9 @@ class Engine:
 
     @ti.kernel
     def _step(self, n: ti.i32, dt: ti.f64, row: ti.i32, nbr: ti.template(),
-              hist: ti.template(), buf: ti.template(), half: ti.template(), integrate: ti.template(),
-              cohesion: ti.template(), bonds: ti.template(), clumps: ti.template(),
-              periodic: ti.template()) -> ti.f64:
+              hist: ti.template(), buf: ti.template(), half: ti.template(),
+              integrate: ti.template(), cohesion: ti.template(), bonds: ti.template(),
+              clumps: ti.template(), periodic: ti.template()) -> ti.f64:
         """One step with the deck pose of row ``row`` of the pose table (parallel loops)."""
         self._pose_row(row)  # serial part, once per step
         self._one_step(n, dt, nbr, hist, buf, half, integrate, cohesion, bonds, clumps, periodic)
