@@ -60,6 +60,11 @@ def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None, quick_com
     `kernels.engine.Engine.advance` (and the same code on another CPU) part after a few
     thousand steps. Without it they agree bit for bit, at no measured cost
     (docs/benchmarks.md).
+
+    Taichi's CPU pass ``make_cpu_multithreading_loop`` is off. That pass makes a loop
+    of fewer than 512 iterations a single task, so the team of threads of
+    `kernels.engine.Engine._steps_team`, one iteration per thread, would run on one thread.
+    Without the pass, each loop's tasks are sized by Taichi's runtime (``ti.loop_config``).
     """
     import taichi as ti
 
@@ -72,6 +77,7 @@ def init_taichi(arch="cpu", threads=None, debug=False, cache_dir=None, quick_com
         debug=bool(debug),
         offline_cache=True,
         fast_math=False,
+        make_cpu_multithreading_loop=False,
         log_level=ti.WARN,
     )
     if quick_compile is None:

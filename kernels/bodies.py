@@ -92,6 +92,13 @@ class BodySteps:
         s = self.s
         clump.clump_step(self.cf, s.pos, s.vel, s.omega, s.force, s.torque, dt, self.g[None], 2)
 
+    @ti.func
+    def integrate_one(self, b, dt):
+        """Clump b's part of `integrate_func`."""
+        s = self.s
+        clump.clump_step_one(self.cf, b, s.pos, s.vel, s.omega, s.force, s.torque, dt,
+                             self.g[None], 2)
+
     @ti.kernel
     def fibre_forces(self, n: ti.i32, dt: ti.f64):
         self.forces_func(n, dt)

@@ -217,22 +217,30 @@ def clump_step(cf: ti.template(), pos: ti.template(), vel: ti.template(), omega:
                order: ti.template()):
     """Gather, integrate and scatter every live clump (ti.func: call inside a kernel)."""
     for b in range(cf.count[None]):
-        _gather(cf, b, pos, force, torque, gravity)
-        # translation, semi-implicit Euler like the free spheres
-        cf.V[b] += cf.F[b] / cf.mass[b] * dt
-        cf.X[b] += cf.V[b] * dt
-        # rotation: world angular momentum, then an exact rotation of the orientation
-        cf.L[b] += cf.T[b] * dt
-        q0 = cf.q[b]
-        w = world_omega(q0, cf.inertia[b], cf.L[b])
-        if ti.static(order == 2):
-            qh = quat_mul(quat_exp(0.5 * dt * w), q0)
-            w = world_omega(qh, cf.inertia[b], cf.L[b])
-        q1 = quat_mul(quat_exp(dt * w), q0)
-        q1 = q1 / q1.norm()  # remove round-off drift of |q|
-        cf.q[b] = q1
-        cf.omega[b] = world_omega(q1, cf.inertia[b], cf.L[b])
-        _scatter(cf, b, pos, vel, omega)
+        clump_step_one(cf, b, pos, vel, omega, force, torque, dt, gravity, order)
+
+
+@ti.func
+def clump_step_one(cf: ti.template(), b, pos: ti.template(), vel: ti.template(),
+                   omega: ti.template(), force: ti.template(), torque: ti.template(), dt: ti.f64,
+                   gravity: vec3, order: ti.template()):
+    """Clump b's part of `clump_step`."""
+    _gather(cf, b, pos, force, torque, gravity)
+    # translation, semi-implicit Euler like the free spheres
+    cf.V[b] += cf.F[b] / cf.mass[b] * dt
+    cf.X[b] += cf.V[b] * dt
+    # rotation: world angular momentum, then an exact rotation of the orientation
+    cf.L[b] += cf.T[b] * dt
+    q0 = cf.q[b]
+    w = world_omega(q0, cf.inertia[b], cf.L[b])
+    if ti.static(order == 2):
+        qh = quat_mul(quat_exp(0.5 * dt * w), q0)
+        w = world_omega(qh, cf.inertia[b], cf.L[b])
+    q1 = quat_mul(quat_exp(dt * w), q0)
+    q1 = q1 / q1.norm()  # remove round-off drift of |q|
+    cf.q[b] = q1
+    cf.omega[b] = world_omega(q1, cf.inertia[b], cf.L[b])
+    _scatter(cf, b, pos, vel, omega)
 
 
 @ti.func

@@ -48,9 +48,12 @@ as before.
 
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
 device once per chunk) and works only at list builds. On one CPU thread all steps between two
-builds run in one launch (`_steps`, a serial loop); otherwise each step is one launch of
-parallel loops (`_step`). Both run the same functions in the same order; with Taichi's fast
-math off (`kernels.init_taichi`) they give the same bits.
+builds run in one launch (`_steps`, a serial loop). On several CPU threads, without fibres,
+so do they: one task per thread for the whole launch, each step's pairs, spheres and clumps
+handed out in chunks, a barrier after each phase (`_steps_team`). Otherwise each step is one
+launch of parallel loops (`_step`). All run the same functions in the same order, each pair,
+sphere and clump on one thread; with Taichi's fast math off (`kernels.init_taichi`) they give
+the same bits.
 
 The deck moves rigidly: the host passes its pose (rotation matrix Rd, translation u about the
 centre c) and rates (u', w) for each step; a point fixed to the deck at rest position X is at
@@ -59,6 +62,7 @@ c + Rd (X - c) + u and moves with u' + w x (x - c - u).
 
 
 import math
+import os
 import time
 
 import numpy as np
@@ -74,6 +78,8 @@ from kernels.state import SPHERE_FIELDS, State
 
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
+TEAM_CHUNK = 256   # pairs or spheres a thread of the team takes at a time (`_steps_team`)
+TEAM_SPIN_LIMIT = 1 << 28   # a barrier's spins before the team gives up: several seconds
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -105,8 +111,11 @@ class Engine:
         Periodic width W [m]: x is periodic over [-W/2, W/2) (module docstring); None or 0 =
         not periodic. ValueError when W holds fewer than 3 neighbour cells (2 R_max + skin).
     batched : bool or None
-        Run the steps between two list builds in one kernel launch on one thread (`advance`);
-        None = when Taichi runs on one CPU thread, where it saves the per-step launch cost.
+        Run the steps between two list builds in one kernel launch (`advance`): on one CPU
+        thread, or on the team of all CPU threads when no sphere is in a fibre
+        (`_steps_team`); True forces it, on one thread, for fibres on several threads. None =
+        on the CPU wherever one of the two applies: it saves the per-step launch and the
+        thread pool's wake-ups.
     small_radius : float
         Spheres up to this radius [m] also get a fine neighbour grid (`kernels.neighbour`,
         `kernels.neighbour.two_level_split`); 0 = one grid.
@@ -165,8 +174,17 @@ class Engine:
         # deck poses of up to POSE_ROWS steps (theta, u, du, w per row), loaded once per chunk
         self.pose_table = ti.field(ti.f64, shape=(POSE_ROWS, 12))
         cfg = ti.lang.impl.current_cfg()
-        self.batched = (cfg.arch == ti.cpu and cfg.cpu_max_num_threads == 1
-                        if batched is None else bool(batched))
+        self.batched = batched
+        self.on_cpu = cfg.arch == ti.cpu
+        # CPU threads that share one launch of many steps (`_steps_team`)
+        self.team = 1
+        if cfg.arch == ti.cpu and not cfg.make_cpu_multithreading_loop:
+            self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
+        self.team_next = ti.field(ti.i32, shape=3)   # next pair, sphere and clump to hand out
+        self.team_sync = ti.field(ti.i32, shape=3)   # barrier: arrivals, generation, failure
+        self.team_spin_limit = ti.field(ti.i32, shape=())
+        self.team_spin_limit[None] = TEAM_SPIN_LIMIT
+        self.team_done = ti.field(ti.i32, shape=())
         self.grav = ti.Vector.field(3, ti.f64, shape=())
         self.kill_z_f = ti.field(ti.f64, shape=())
         self.kill_z_f[None] = self.kill_z
@@ -423,36 +441,42 @@ class Engine:
         ``hist``. A pair out of reach reads nothing but its flag: a history is nonzero only
         where ``touch`` is set (after the last step, or by the list build), so only there is it
         reset. Pairs whose sphere a has left the domain are skipped."""
-        s = self.state
         for c in range(self.nb.n_half[None]):
-            k = half[c].k
-            a = half[c].i
-            if s.alive[a]:
-                b = nbr[k]
-                d = self._separation(a, b, periodic)
-                if self._within_reach(a, b, d, cohesion):
-                    hk = hist[k]
-                    # some material pair is cohesive: the JKR law for all (a compile-time choice)
-                    pair = ti.static(self._pair_jkr if cohesion else self._pair)
-                    fa, ta, tb, qa, qb, h = pair(a, b, d, dt, hk)
-                    if (h != hk).any():
-                        hist[k] = h
-                    touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
-                                    or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
-                    m = buf[k].mirror
-                    buf[k].touch = touch
-                    buf[m].touch = touch
-                    if touch:
-                        buf[k].f = fa
-                        buf[k].t = ta
-                        buf[k].q = qa
-                        buf[m].f = -fa   # the reaction on b (negation is exact)
-                        buf[m].t = tb
-                        buf[m].q = qb
-                elif buf[k].touch:
-                    buf[k].touch = 0
-                    buf[buf[k].mirror].touch = 0
-                    hist[k] = ti.Vector([0.0, 0.0, 0.0])
+            self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
+
+    @ti.func
+    def _sweep_entry(self, c, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
+                     half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
+        """Entry c of the half list: the pair's step of `_pair_sweep`."""
+        s = self.state
+        k = half[c].k
+        a = half[c].i
+        if s.alive[a]:
+            b = nbr[k]
+            d = self._separation(a, b, periodic)
+            if self._within_reach(a, b, d, cohesion):
+                hk = hist[k]
+                # some material pair is cohesive: the JKR law for all (a compile-time choice)
+                pair = ti.static(self._pair_jkr if cohesion else self._pair)
+                fa, ta, tb, qa, qb, h = pair(a, b, d, dt, hk)
+                if (h != hk).any():
+                    hist[k] = h
+                touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
+                                or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
+                m = buf[k].mirror
+                buf[k].touch = touch
+                buf[m].touch = touch
+                if touch:
+                    buf[k].f = fa
+                    buf[k].t = ta
+                    buf[k].q = qa
+                    buf[m].f = -fa   # the reaction on b (negation is exact)
+                    buf[m].t = tb
+                    buf[m].q = qb
+            elif buf[k].touch:
+                buf[k].touch = 0
+                buf[buf[k].mirror].touch = 0
+                hist[k] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
     def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
@@ -461,6 +485,13 @@ class Engine:
         """Each sphere's force and torque: the pair results of `_pair_sweep` gathered in list
         order, then the deck contacts; with ``integrate``, the free sphere is then integrated
         (`_integrate_sphere`)."""
+        self._pair_sweep(nbr, hist, buf, half, dt, cohesion, periodic)
+        for i in range(n):
+            self._sphere_sum(i, dt, buf, integrate)
+
+    @ti.func
+    def _sphere_sum(self, i, dt, buf: ti.template(), integrate: ti.template()):
+        """Sphere i's step of `_contact_loop`: its force and torque, then its integration."""
         s = self.state
         g = self.deck
         zero = ti.Vector([0.0, 0.0, 0.0])
@@ -469,99 +500,97 @@ class Engine:
         centre = self.pose_c[None]
         du = self.pose_du[None]
         w_deck = self.pose_w[None]
-        self._pair_sweep(nbr, hist, buf, half, dt, cohesion, periodic)
-        for i in range(n):
-            F = ti.Vector([0.0, 0.0, 0.0])
-            T = ti.Vector([0.0, 0.0, 0.0])
-            Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
-            n_roll = 0
-            if s.alive[i]:
-                # gather i's side of each pair from its own entries, in list order: the same sums
-                # as evaluating the pair from both sides, in the same order
-                for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                    if buf[k].touch:
-                        F += buf[k].f
-                        T += buf[k].t
-                        q = buf[k].q
-                        Tr += q
-                        if q.norm_sqr() > 0.0:
-                            n_roll += 1
-                # deck: plate contacts (2 slots per plate) then walls, in the deck's rest frame;
-                # one loop over slots so the wall-contact law is inlined only once
-                old_touch = self.wall_touch[i]
-                cand = self.deck_cand[i] | old_touch
-                touch = 0
-                ri = s.radius[i]
-                x_cen = centre + u
-                p_d = centre + Rd.transpose() @ (s.pos[i] - x_cen)
-                n_pl = g.n_plates[None]
-                n2s = ti.Vector([0.0, 0.0, 1.0])
-                d2s = 1e300
-                p_l = ti.Vector([0.0, 0.0, 0.0])
-                n_slots = SLOTS_PER_PLATE * n_pl + g.n_walls[None]
-                if cand == 0:
-                    n_slots = 0  # far from every deck surface until the next list build
-                for c in range(n_slots):
-                    slot_bit = c
-                    if c >= SLOTS_PER_PLATE * n_pl:
-                        slot_bit = MAX_PLATES * SLOTS_PER_PLATE + c - SLOTS_PER_PLATE * n_pl
-                    if not (cand >> slot_bit) & 1:
-                        continue
-                    nq = ti.Vector([0.0, 0.0, 1.0])
-                    dq = 1e300
-                    rot = ti.Matrix.identity(ti.f64, 3)
-                    wmat = 0
-                    slot = c
-                    pl = -1
-                    if c < SLOTS_PER_PLATE * n_pl:
-                        pl = c // SLOTS_PER_PLATE
-                        rot = g.rot[pl]
-                        wmat = g.plate_mat[pl]
-                        if c % SLOTS_PER_PLATE == 0:
-                            p_l = g.local(pl, p_d)
-                            n1, d1, n2, d2 = g.contacts(pl, p_l, ri)
-                            nq = n1
-                            dq = d1
-                            n2s = n2
-                            d2s = d2
-                        else:
-                            nq = n2s
-                            dq = d2s
+        F = ti.Vector([0.0, 0.0, 0.0])
+        T = ti.Vector([0.0, 0.0, 0.0])
+        Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
+        n_roll = 0
+        if s.alive[i]:
+            # gather i's side of each pair from its own entries, in list order: the same sums
+            # as evaluating the pair from both sides, in the same order
+            for k in range(self.nb.off[i], self.nb.off[i + 1]):
+                if buf[k].touch:
+                    F += buf[k].f
+                    T += buf[k].t
+                    q = buf[k].q
+                    Tr += q
+                    if q.norm_sqr() > 0.0:
+                        n_roll += 1
+            # deck: plate contacts (2 slots per plate) then walls, in the deck's rest frame;
+            # one loop over slots so the wall-contact law is inlined only once
+            old_touch = self.wall_touch[i]
+            cand = self.deck_cand[i] | old_touch
+            touch = 0
+            ri = s.radius[i]
+            x_cen = centre + u
+            p_d = centre + Rd.transpose() @ (s.pos[i] - x_cen)
+            n_pl = g.n_plates[None]
+            n2s = ti.Vector([0.0, 0.0, 1.0])
+            d2s = 1e300
+            p_l = ti.Vector([0.0, 0.0, 0.0])
+            n_slots = SLOTS_PER_PLATE * n_pl + g.n_walls[None]
+            if cand == 0:
+                n_slots = 0  # far from every deck surface until the next list build
+            for c in range(n_slots):
+                slot_bit = c
+                if c >= SLOTS_PER_PLATE * n_pl:
+                    slot_bit = MAX_PLATES * SLOTS_PER_PLATE + c - SLOTS_PER_PLATE * n_pl
+                if not (cand >> slot_bit) & 1:
+                    continue
+                nq = ti.Vector([0.0, 0.0, 1.0])
+                dq = 1e300
+                rot = ti.Matrix.identity(ti.f64, 3)
+                wmat = 0
+                slot = c
+                pl = -1
+                if c < SLOTS_PER_PLATE * n_pl:
+                    pl = c // SLOTS_PER_PLATE
+                    rot = g.rot[pl]
+                    wmat = g.plate_mat[pl]
+                    if c % SLOTS_PER_PLATE == 0:
+                        p_l = g.local(pl, p_d)
+                        n1, d1, n2, d2 = g.contacts(pl, p_l, ri)
+                        nq = n1
+                        dq = d1
+                        n2s = n2
+                        d2s = d2
                     else:
-                        wl = c - SLOTS_PER_PLATE * n_pl
-                        slot = MAX_PLATES * SLOTS_PER_PLATE + wl
-                        wmat = g.wall_mat[wl]
-                        nq = g.wall_normal[wl]
-                        dq = (p_d - g.wall_point[wl]).dot(nq)
-                        if dq <= 0.0:  # centre beyond the wall plane: escaped, no contact
-                            dq = 1e300
-                    if dq < ri and pl >= 0 and (g.seam_lo[pl] >= 0 or g.seam_hi[pl] >= 0):
-                        keep, shared = g.seam_rule(pl, p_l, nq, dq, ri)
-                        if keep == 0:
-                            dq = 1e300  # not a point of the deck's surface (kernels.deck)
-                        elif c % SLOTS_PER_PLATE == 0 and not (old_touch >> slot) & 1:
-                            self._seam_handover(i, pl, slot, shared, old_touch, touch)
-                    if dq < ri:
-                        nw = Rd @ (rot @ nq)
-                        f, t, tr = self._wall(i, nw, ri - dq, slot, wmat, dt, x_cen, du, w_deck)
-                        F += f
-                        T += t
-                        Tr += tr
-                        if tr.norm_sqr() > 0.0:
-                            n_roll += 1
-                        touch |= 1 << slot
-                ended = old_touch & ~touch
-                if ended != 0:
-                    for sl in range(N_WALL_SLOTS):
-                        if (ended >> sl) & 1:
-                            self.wall_hist[sl, i] = zero
-                self.wall_touch[i] = touch
-                if n_roll > 1:  # one contact's law caps itself; the sum needs its own cap
-                    Tr = rolling_total(Tr, s.omega[i], s.inv_inertia[i], dt)
-            s.force[i] = F
-            s.torque[i] = T + Tr
-            if ti.static(integrate):
-                self._integrate_sphere(i, dt)
+                        nq = n2s
+                        dq = d2s
+                else:
+                    wl = c - SLOTS_PER_PLATE * n_pl
+                    slot = MAX_PLATES * SLOTS_PER_PLATE + wl
+                    wmat = g.wall_mat[wl]
+                    nq = g.wall_normal[wl]
+                    dq = (p_d - g.wall_point[wl]).dot(nq)
+                    if dq <= 0.0:  # centre beyond the wall plane: escaped, no contact
+                        dq = 1e300
+                if dq < ri and pl >= 0 and (g.seam_lo[pl] >= 0 or g.seam_hi[pl] >= 0):
+                    keep, shared = g.seam_rule(pl, p_l, nq, dq, ri)
+                    if keep == 0:
+                        dq = 1e300  # not a point of the deck's surface (kernels.deck)
+                    elif c % SLOTS_PER_PLATE == 0 and not (old_touch >> slot) & 1:
+                        self._seam_handover(i, pl, slot, shared, old_touch, touch)
+                if dq < ri:
+                    nw = Rd @ (rot @ nq)
+                    f, t, tr = self._wall(i, nw, ri - dq, slot, wmat, dt, x_cen, du, w_deck)
+                    F += f
+                    T += t
+                    Tr += tr
+                    if tr.norm_sqr() > 0.0:
+                        n_roll += 1
+                    touch |= 1 << slot
+            ended = old_touch & ~touch
+            if ended != 0:
+                for sl in range(N_WALL_SLOTS):
+                    if (ended >> sl) & 1:
+                        self.wall_hist[sl, i] = zero
+            self.wall_touch[i] = touch
+            if n_roll > 1:  # one contact's law caps itself; the sum needs its own cap
+                Tr = rolling_total(Tr, s.omega[i], s.inv_inertia[i], dt)
+        s.force[i] = F
+        s.torque[i] = T + Tr
+        if ti.static(integrate):
+            self._integrate_sphere(i, dt)
 
     @ti.func
     def _seam_handover(self, i, pl, slot, shared, old_touch, touch):
@@ -669,6 +698,103 @@ class Engine:
                 if self.body_steps.bf.n_broken[None] != broken:
                     break   # the host splits the fibre (a step hook) before the next step
         return done
+
+    @ti.func
+    def _team_barrier(self, q):
+        """Each thread of the team waits here until all have arrived at the end of phase q: an
+        arrival counter and a generation, only ever touched by atomics (which order the
+        memory accesses around them). The last to arrive resets the counter and phase q's
+        work counter (no thread claims from it before its next phase, after another barrier)
+        and opens the next generation. A thread that has spun ``team_spin_limit`` times in
+        vain sets the failure flag: the team is not running at once (`_steps_team`). Returns
+        the flag."""
+        gen = ti.atomic_or(self.team_sync[1], 0)
+        if ti.atomic_add(self.team_sync[0], 1) == ti.static(self.team - 1):
+            ti.atomic_sub(self.team_sync[0], ti.static(self.team))
+            ti.atomic_and(self.team_next[q], 0)
+            ti.atomic_add(self.team_sync[1], 1)
+        else:
+            spins = 0
+            limit = self.team_spin_limit[None]
+            while ti.atomic_or(self.team_sync[1], 0) == gen and spins < limit:
+                spins += 1
+            if spins >= limit:
+                ti.atomic_or(self.team_sync[2], 1)
+        return ti.atomic_or(self.team_sync[2], 0)
+
+    @ti.kernel
+    def _steps_team(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32,
+                    disp_limit: ti.f64, nbr: ti.template(), hist: ti.template(),
+                    buf: ti.template(), half: ti.template(), cohesion: ti.template(),
+                    clumps: ti.template(), periodic: ti.template()) -> ti.i32:
+        """`_steps` on the team of ``team`` CPU threads, for runs without fibres: one task per
+        thread for the whole launch. Each step's phases (the pair sweep, the spheres, with
+        clumps then the clumps) are handed out in chunks by atomic counters, with a barrier
+        after each: a phase reads what the one before wrote. Each pair, sphere and clump is
+        computed by one thread, in the order of `_step`: the same results, bit for bit.
+        Returns the steps done, or -1 when the team did not meet at a barrier (its threads
+        were not all running: the state is then half a step on)."""
+        for q in ti.static(range(3)):
+            self.team_next[q] = 0
+        self.team_sync[0] = 0
+        self.team_sync[2] = 0
+        ti.loop_config(block_dim=1)
+        for member in range(ti.static(self.team)):
+            done = 0
+            for k in range(count):
+                if member == 0:
+                    self._pose_row(row0 + k)   # read only after the barrier below
+                n_half = self.nb.n_half[None]
+                c0, c1 = self._team_claim(0, n_half)
+                while c0 < n_half:
+                    for c in range(c0, c1):
+                        self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
+                    c0, c1 = self._team_claim(0, n_half)
+                if self._team_barrier(0):
+                    break
+                c0, c1 = self._team_claim(1, n)
+                while c0 < n:
+                    for i in range(c0, c1):
+                        self._sphere_sum(i, dt, buf, True)
+                    c0, c1 = self._team_claim(1, n)
+                if self._team_barrier(1):
+                    break
+                if ti.static(clumps):
+                    n_clumps = self.body_steps.cf.count[None]
+                    c0, c1 = self._team_claim(2, n_clumps)
+                    while c0 < n_clumps:
+                        for b in range(c0, c1):
+                            self.body_steps.integrate_one(b, dt)
+                            self._track_clump(b)
+                        c0, c1 = self._team_claim(2, n_clumps)
+                    if self._team_barrier(2):
+                        break
+                done = k + 1
+                # max_disp2 is final here, the same for every thread, until the next sphere loop
+                if 2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit:
+                    break
+            if member == 0:
+                self.team_done[None] = done
+        if self.team_sync[2]:
+            self.team_done[None] = -1
+        return self.team_done[None]
+
+    @ti.func
+    def _team_claim(self, q, total):
+        """This thread's next chunk [c0, c1) of the ``total`` items of phase q of a step (c0 >=
+        total: none left), from the phase's counter."""
+        c0 = ti.atomic_add(self.team_next[q], TEAM_CHUNK)
+        return c0, ti.min(c0 + TEAM_CHUNK, total)
+
+    @ti.func
+    def _track_clump(self, b):
+        """`_track_loop` for the member spheres of clump b."""
+        s = self.state
+        cf = self.body_steps.cf
+        for m in range(cf.tpl_count[cf.template[b]]):
+            i = cf.sphere_of[cf.first[b] + m]
+            if s.alive[i]:
+                self._record_displacement(s.pos[i] - self.nb.x_ref[i])
 
     @ti.kernel
     def _load_poses(self, poses: ti.types.ndarray(dtype=ti.f64, ndim=2), rows: ti.i32):
@@ -841,9 +967,10 @@ class Engine:
         deck pose (theta, u, du, w) of step k.
 
         The rows go to the device once (the pose table); the host works only at list builds.
-        On one CPU thread (``batched``) the steps between two list builds run in one kernel
-        launch, which ends early after a step that broke a bond; otherwise one launch per step
-        (Python launch overhead is ~0.1-0.3 ms). Step hooks run after each launch. Force or
+        With ``batched`` the steps between two list builds run in one kernel launch, on one
+        CPU thread or on the team of threads (`_steps_team`), which ends early after a step
+        that broke a bond; otherwise one launch per step (Python launch overhead is ~0.1-0.3
+        ms). Step hooks run after each launch. Force or
         integrate hooks and timing mode launch the phases of each step separately. All paths
         do the same operations in the same order: the same results, bit for bit.
         """
@@ -858,10 +985,14 @@ class Engine:
         # the JKR reach eats into the skin (0 without cohesion): see set_pair_table
         disp_limit = self.skin - self.cohesion_reach
         fused = not (self.force_hooks or self.integrate_hooks or self.timing)
-        batched = self.batched and fused
         bodies = self.body_steps
         bonds = bodies is not None and bodies.bf is not None
         clumps = bodies is not None and bodies.cf is not None
+        # several threads share a launch (the team) only without fibres, whose kernels have
+        # parallel loops of their own; with them, one thread runs the batch
+        teamed = self.team > 1 and not bonds
+        by_default = self.on_cpu and (self.team == 1 or teamed)
+        batched = fused and (by_default if self.batched is None else self.batched)
         # compile-time switches: runs without a cohesive pair use the Hertz-Mindlin kernel alone
         # (unchanged code, compile time and speed); gamma values themselves are runtime data
         flags = (self.cohesion_reach > 0.0, fused and bonds, fused and clumps, self.periodic)
@@ -881,8 +1012,17 @@ class Engine:
             if batched:   # up to the first pose that moved the deck half a skin
                 ahead = np.flatnonzero(travel[row:] >= half_skin)
                 count = int(ahead[0]) if len(ahead) else len(block) - row
-                done = self._steps(n, dt, row, count, disp_limit, self.nb.nbr, self.nb.hist,
-                                   self.nb.buf, self.nb.half, *flags)
+                lists = (self.nb.nbr, self.nb.hist, self.nb.buf, self.nb.half)
+                if teamed:
+                    done = self._steps_team(n, dt, row, count, disp_limit, *lists, flags[0],
+                                            flags[2], flags[3])
+                    if done < 0:
+                        raise RuntimeError(
+                            f"the {self.team} CPU threads of a step did not all run at once (a "
+                            f"barrier waited {self.team_spin_limit[None]} spins); run on fewer "
+                            "threads (--threads) or on a less busy machine")
+                else:
+                    done = self._steps(n, dt, row, count, disp_limit, *lists, *flags)
                 self._disp2 = self.nb.max_disp2[None]
                 for hook in self.step_hooks:
                     hook(self, t + (row + done - 1) * dt, dt)

@@ -1,7 +1,8 @@
 """Engine-level checks: energy conservation (e = 1, mu = 0), results independent of the thread
 count, spatial re-sort does not change the physics, neighbour-list overflow grows the storage and
-redoes the step, the list skips clump members and bonded fibre neighbours, and each pair's two
-list entries hold its two sides' results."""
+redoes the step, the list skips clump members and bonded fibre neighbours, each pair's two list
+entries hold its two sides' results, and a team of threads sharing one launch of many steps gives
+the bits of one launch per step."""
 
 
 import numpy as np
@@ -70,7 +71,8 @@ def test_energy_conserved_elastic_frictionless_bed(taichi):
     assert max(errs) < 5e-3 * abs(e0)
 
 
-def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=0.015, arch="cpu"):
+def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=0.015, arch="cpu",
+               batched=None):
     import taichi as ti
     from kernels import init_taichi
 
@@ -78,9 +80,11 @@ def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=
     try:
         sim = Simulation(bed(count=120, resort_every=resort_every, top=top),
                          pair_capacity=pair_capacity)
+        sim.engine.batched = batched
         sim.advance(steps)
         out = sim.by_id("pos", "vel", "omega")
-        info = (sim.engine.nb.grows, sim.engine.nb.builds, sim.engine.nb.n_pairs)
+        info = (sim.engine.nb.grows, sim.engine.nb.builds, sim.engine.nb.n_pairs,
+                sim.engine.launches, sim.engine.team)
     finally:
         ti.reset()
     return out, info
@@ -95,6 +99,35 @@ def test_results_independent_of_thread_count():
         assert np.array_equal(x, y)
 
 
+def test_team_of_threads_gives_the_bits_of_one_launch_per_step():
+    """On two threads the steps between two list builds run in one launch, its threads meeting
+    at a barrier after each phase (`kernels.engine.Engine._steps_team`): the same bits as one
+    launch per step on two threads and as one thread, in a launch per list build."""
+    one, _ = _bed_state(threads=1)
+    team, (_, builds, _, launches, size) = _bed_state(threads=2)
+    per_step, (_, builds_b, _, launches_b, _) = _bed_state(threads=2, batched=False)
+    assert size == 2 and launches == builds < 50 and builds == builds_b and launches_b == 300
+    for x, y, z in zip(one, team, per_step):
+        assert np.array_equal(x, y) and np.array_equal(y, z)
+
+
+def test_team_that_cannot_meet_fails_loudly(monkeypatch):
+    """A team of more threads than Taichi runs at once would wait at its first barrier for
+    ever: after the spin limit the step fails with a clear error instead of hanging."""
+    import taichi as ti
+    from kernels import engine, init_taichi
+
+    monkeypatch.setattr(engine, "TEAM_SPIN_LIMIT", 1 << 16)
+    init_taichi(threads=2)
+    try:
+        sim = Simulation(bed(count=40))
+        sim.engine.team = 3  # three tasks for two threads: the third starts only too late
+        with pytest.raises(RuntimeError, match="did not all run at once"):
+            sim.advance(20)
+    finally:
+        ti.reset()
+
+
 def test_resort_does_not_change_the_physics():
     """Re-sorting the arrays in cell order only changes summation order: states agree to 1e-9 m."""
     a, _ = _bed_state(resort_every=1)
@@ -107,8 +140,8 @@ def test_resort_does_not_change_the_physics():
 def test_neighbour_overflow_grows_and_redoes_the_step(threads):
     """A list storage of 64 entries overflows on the first build; the host grows it and redoes
     the build: the run is bit-identical to one with ample storage."""
-    a, (grows, _, n_pairs) = _bed_state(threads=threads, pair_capacity=64)
-    b, (grows_b, _, _) = _bed_state(threads=threads, pair_capacity=1 << 16)
+    a, (grows, _, n_pairs, _, _) = _bed_state(threads=threads, pair_capacity=64)
+    b, (grows_b, *_) = _bed_state(threads=threads, pair_capacity=1 << 16)
     assert n_pairs > 64 and grows >= 1 and grows_b == 0
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
@@ -408,3 +441,34 @@ def test_one_launch_batches_equal_one_launch_per_step(taichi):
     assert launches_b == steps_b and launches_a < steps_a / 5   # batches of several steps
     differ = [k for k in a if not np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")]
     assert not differ, differ
+
+
+def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
+    """Clumps on two threads, fed and removed: the team's third phase (each clump integrated by
+    one thread, its members' displacements tracked) gives the bits of one launch per step on two
+    threads and of one thread's batches, in as many launches as the latter."""
+    import taichi as ti
+    import test_checkpoint as TC
+    from kernels import init_taichi
+    from pipeline import checkpoint as CK
+
+    runs = []
+    for threads, batched in ((2, None), (2, False), (1, None)):
+        init_taichi(threads=threads)
+        try:
+            sim = Simulation(TC.scenario(kinds=("db", "rt")), **TC.CAPS)
+            sim.engine.batched = batched
+            sim.add_feed([0.0005, 0.0022], "db", 2, *TC.BOX, velocity=(0, 0, -0.3), seed=5)
+            sim.advance(150)
+            sim.remove([TC._ids(sim, "db")[0]])
+            sim.advance(150)
+            runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
+                         sim.bodies.cf.count[None]))
+        finally:
+            ti.reset()
+    (team, launches, size, clumps), (per_step, launches_b, _, _), (one, launches_c, _, _) = runs
+    assert size == 2 and clumps >= 4 and launches == launches_c < 60 and launches_b == 300
+    for other in (per_step, one):
+        differ = [k for k in team if not np.array_equal(team[k], other[k],
+                                                       equal_nan=team[k].dtype.kind == "f")]
+        assert not differ, differ
