@@ -79,7 +79,9 @@ from kernels.state import SPHERE_FIELDS, State
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
 TEAM_CHUNK = 256   # pairs or spheres a thread of the team takes at a time (`_steps_team`)
-TEAM_SPIN_LIMIT = 1 << 28   # a barrier's spins before the team gives up: several seconds
+TEAM_SPIN_LIMIT = 1 << 26   # a barrier's spins before the team gives up: several seconds
+TEAM_PAUSE = 16   # local operations between two looks of a spinning thread at the barrier
+ARRIVED, GENERATION, FAILED, NEXT = 1, 2, 3, 4   # rows of Engine.team_sync
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -180,8 +182,10 @@ class Engine:
         self.team = 1
         if cfg.arch == ti.cpu and not cfg.make_cpu_multithreading_loop:
             self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
-        self.team_next = ti.field(ti.i32, shape=3)   # next pair, sphere and clump to hand out
-        self.team_sync = ti.field(ti.i32, shape=3)   # barrier: arrivals, generation, failure
+        # the team's shared counters, each in a 64-byte row of its own, away from the fields
+        # that every sphere reads (a spinning thread would otherwise evict them): rows
+        # ARRIVED, GENERATION and FAILED of the barrier, then NEXT + q, the next item of phase q
+        self.team_sync = ti.field(ti.i32, shape=(NEXT + 4, 16))
         self.team_spin_limit = ti.field(ti.i32, shape=())
         self.team_spin_limit[None] = TEAM_SPIN_LIMIT
         self.team_done = ti.field(ti.i32, shape=())
@@ -708,19 +712,23 @@ class Engine:
         and opens the next generation. A thread that has spun ``team_spin_limit`` times in
         vain sets the failure flag: the team is not running at once (`_steps_team`). Returns
         the flag."""
-        gen = ti.atomic_or(self.team_sync[1], 0)
-        if ti.atomic_add(self.team_sync[0], 1) == ti.static(self.team - 1):
-            ti.atomic_sub(self.team_sync[0], ti.static(self.team))
-            ti.atomic_and(self.team_next[q], 0)
-            ti.atomic_add(self.team_sync[1], 1)
+        sync = ti.static(self.team_sync)
+        gen = ti.atomic_or(sync[GENERATION, 0], 0)
+        if ti.atomic_add(sync[ARRIVED, 0], 1) == ti.static(self.team - 1):
+            ti.atomic_sub(sync[ARRIVED, 0], ti.static(self.team))
+            ti.atomic_and(sync[NEXT + q, 0], 0)
+            ti.atomic_add(sync[GENERATION, 0], 1)
         else:
             spins = 0
             limit = self.team_spin_limit[None]
-            while ti.atomic_or(self.team_sync[1], 0) == gen and spins < limit:
+            idle = 1.0
+            while ti.atomic_or(sync[GENERATION, 0], 0) == gen and spins < limit:
                 spins += 1
-            if spins >= limit:
-                ti.atomic_or(self.team_sync[2], 1)
-        return ti.atomic_or(self.team_sync[2], 0)
+                for _ in range(TEAM_PAUSE):  # local work between two looks at the shared row
+                    idle = 0.5 * idle + 1.0
+            if spins >= limit or idle < 0.0:   # (idle is never < 0: it keeps the pause)
+                ti.atomic_or(sync[FAILED, 0], 1)
+        return ti.atomic_or(sync[FAILED, 0], 0)
 
     @ti.kernel
     def _steps_team(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32,
@@ -735,9 +743,9 @@ class Engine:
         Returns the steps done, or -1 when the team did not meet at a barrier (its threads
         were not all running: the state is then half a step on)."""
         for q in ti.static(range(3)):
-            self.team_next[q] = 0
-        self.team_sync[0] = 0
-        self.team_sync[2] = 0
+            self.team_sync[NEXT + q, 0] = 0
+        self.team_sync[ARRIVED, 0] = 0
+        self.team_sync[FAILED, 0] = 0
         ti.loop_config(block_dim=1)
         for member in range(ti.static(self.team)):
             done = 0
@@ -775,7 +783,7 @@ class Engine:
                     break
             if member == 0:
                 self.team_done[None] = done
-        if self.team_sync[2]:
+        if self.team_sync[FAILED, 0]:
             self.team_done[None] = -1
         return self.team_done[None]
 
@@ -783,7 +791,7 @@ class Engine:
     def _team_claim(self, q, total):
         """This thread's next chunk [c0, c1) of the ``total`` items of phase q of a step (c0 >=
         total: none left), from the phase's counter."""
-        c0 = ti.atomic_add(self.team_next[q], TEAM_CHUNK)
+        c0 = ti.atomic_add(self.team_sync[NEXT + q, 0], TEAM_CHUNK)
         return c0, ti.min(c0 + TEAM_CHUNK, total)
 
     @ti.func
