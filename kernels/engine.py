@@ -78,10 +78,9 @@ from kernels.state import SPHERE_FIELDS, State
 
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
-TEAM_CHUNK = 256   # pairs or spheres a thread of the team takes at a time (`_steps_team`)
 TEAM_SPIN_LIMIT = 1 << 26   # a barrier's spins before the team gives up: several seconds
 TEAM_PAUSE = 16   # local operations between two looks of a spinning thread at the barrier
-ARRIVED, GENERATION, FAILED, NEXT = 1, 2, 3, 4   # rows of Engine.team_sync
+ARRIVED, GENERATION, FAILED = 1, 2, 3   # rows of Engine.team_sync
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -184,8 +183,8 @@ class Engine:
             self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
         # the team's shared counters, each in a 64-byte row of its own, away from the fields
         # that every sphere reads (a spinning thread would otherwise evict them): rows
-        # ARRIVED, GENERATION and FAILED of the barrier, then NEXT + q, the next item of phase q
-        self.team_sync = ti.field(ti.i32, shape=(NEXT + 4, 16))
+        # ARRIVED, GENERATION and FAILED of the barrier
+        self.team_sync = ti.field(ti.i32, shape=(FAILED + 2, 16))
         self.team_spin_limit = ti.field(ti.i32, shape=())
         self.team_spin_limit[None] = TEAM_SPIN_LIMIT
         self.team_done = ti.field(ti.i32, shape=())
@@ -704,7 +703,7 @@ class Engine:
         return done
 
     @ti.func
-    def _team_barrier(self, q):
+    def _team_barrier(self):
         """Each thread of the team waits here until all have arrived at the end of phase q: an
         arrival counter and a generation, only ever touched by atomics (which order the
         memory accesses around them). The last to arrive resets the counter and phase q's
@@ -716,7 +715,6 @@ class Engine:
         gen = ti.atomic_or(sync[GENERATION, 0], 0)
         if ti.atomic_add(sync[ARRIVED, 0], 1) == ti.static(self.team - 1):
             ti.atomic_sub(sync[ARRIVED, 0], ti.static(self.team))
-            ti.atomic_and(sync[NEXT + q, 0], 0)
             ti.atomic_add(sync[GENERATION, 0], 1)
         else:
             spins = 0
@@ -742,8 +740,6 @@ class Engine:
         computed by one thread, in the order of `_step`: the same results, bit for bit.
         Returns the steps done, or -1 when the team did not meet at a barrier (its threads
         were not all running: the state is then half a step on)."""
-        for q in ti.static(range(3)):
-            self.team_sync[NEXT + q, 0] = 0
         self.team_sync[ARRIVED, 0] = 0
         self.team_sync[FAILED, 0] = 0
         ti.loop_config(block_dim=1)
@@ -752,30 +748,22 @@ class Engine:
             for k in range(count):
                 if member == 0:
                     self._pose_row(row0 + k)   # read only after the barrier below
-                n_half = self.nb.n_half[None]
-                c0, c1 = self._team_claim(0, n_half)
-                while c0 < n_half:
-                    for c in range(c0, c1):
-                        self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
-                    c0, c1 = self._team_claim(0, n_half)
-                if self._team_barrier(0):
+                c0, c1 = self._team_share(member, self.nb.n_half[None])
+                for c in range(c0, c1):
+                    self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
+                if self._team_barrier():
                     break
-                c0, c1 = self._team_claim(1, n)
-                while c0 < n:
-                    for i in range(c0, c1):
-                        self._sphere_sum(i, dt, buf, True)
-                    c0, c1 = self._team_claim(1, n)
-                if self._team_barrier(1):
+                c0, c1 = self._team_share(member, n)
+                for i in range(c0, c1):
+                    self._sphere_sum(i, dt, buf, True)
+                if self._team_barrier():
                     break
                 if ti.static(clumps):
-                    n_clumps = self.body_steps.cf.count[None]
-                    c0, c1 = self._team_claim(2, n_clumps)
-                    while c0 < n_clumps:
-                        for b in range(c0, c1):
-                            self.body_steps.integrate_one(b, dt)
-                            self._track_clump(b)
-                        c0, c1 = self._team_claim(2, n_clumps)
-                    if self._team_barrier(2):
+                    c0, c1 = self._team_share(member, self.body_steps.cf.count[None])
+                    for b in range(c0, c1):
+                        self.body_steps.integrate_one(b, dt)
+                        self._track_clump(b)
+                    if self._team_barrier():
                         break
                 done = k + 1
                 # max_disp2 is final here, the same for every thread, until the next sphere loop
@@ -788,11 +776,14 @@ class Engine:
         return self.team_done[None]
 
     @ti.func
-    def _team_claim(self, q, total):
-        """This thread's next chunk [c0, c1) of the ``total`` items of phase q of a step (c0 >=
-        total: none left), from the phase's counter."""
-        c0 = ti.atomic_add(self.team_sync[NEXT + q, 0], TEAM_CHUNK)
-        return c0, ti.min(c0 + TEAM_CHUNK, total)
+    def _team_share(self, member, total):
+        """Team member ``member``'s share [c0, c1) of ``total`` items: the same contiguous run
+        at every step, so each thread keeps working on the spheres (spatially sorted) whose
+        data its core's caches hold."""
+        team = ti.static(self.team)
+        c0 = ti.cast(ti.cast(member, ti.i64) * total // team, ti.i32)
+        c1 = ti.cast(ti.cast(member + 1, ti.i64) * total // team, ti.i32)
+        return c0, c1
 
     @ti.func
     def _track_clump(self, b):
