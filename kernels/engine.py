@@ -49,8 +49,9 @@ as before.
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
 device once per chunk) and works only at list builds. On one CPU thread all steps between two
 builds run in one launch (`_steps`, a serial loop). On several CPU threads, without fibres,
-so do they: one task per thread for the whole launch, each step's pairs, spheres and clumps
-handed out in chunks, a barrier after each phase (`_steps_team`). Otherwise each step is one
+so do they: one task per thread for the whole launch, each thread with the same share of each
+step's pairs, spheres and clumps, a barrier after each phase (`_steps_team`). Otherwise each
+step is one
 launch of parallel loops (`_step`). All run the same functions in the same order, each pair,
 sphere and clump on one thread; with Taichi's fast math off (`kernels.init_taichi`) they give
 the same bits.
@@ -181,9 +182,9 @@ class Engine:
         self.team = 1
         if cfg.arch == ti.cpu and not cfg.make_cpu_multithreading_loop:
             self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
-        # the team's shared counters, each in a 64-byte row of its own, away from the fields
-        # that every sphere reads (a spinning thread would otherwise evict them): rows
-        # ARRIVED, GENERATION and FAILED of the barrier
+        # the team's barrier: rows ARRIVED, GENERATION and FAILED, each counter in a 64-byte
+        # row of its own, away from the fields every sphere reads (a spinning thread would
+        # otherwise evict them from the other threads' caches)
         self.team_sync = ti.field(ti.i32, shape=(FAILED + 2, 16))
         self.team_spin_limit = ti.field(ti.i32, shape=())
         self.team_spin_limit[None] = TEAM_SPIN_LIMIT
@@ -704,13 +705,11 @@ class Engine:
 
     @ti.func
     def _team_barrier(self):
-        """Each thread of the team waits here until all have arrived at the end of phase q: an
-        arrival counter and a generation, only ever touched by atomics (which order the
-        memory accesses around them). The last to arrive resets the counter and phase q's
-        work counter (no thread claims from it before its next phase, after another barrier)
-        and opens the next generation. A thread that has spun ``team_spin_limit`` times in
-        vain sets the failure flag: the team is not running at once (`_steps_team`). Returns
-        the flag."""
+        """Each thread of the team waits here until all have arrived: an arrival counter and a
+        generation, only ever touched by atomics (which order the memory accesses around
+        them). The last to arrive resets the counter and opens the next generation. A thread
+        that has spun ``team_spin_limit`` times in vain sets the failure flag: the team is not
+        running at once (`_steps_team`). Returns the flag."""
         sync = ti.static(self.team_sync)
         gen = ti.atomic_or(sync[GENERATION, 0], 0)
         if ti.atomic_add(sync[ARRIVED, 0], 1) == ti.static(self.team - 1):
@@ -734,8 +733,8 @@ class Engine:
                     buf: ti.template(), half: ti.template(), cohesion: ti.template(),
                     clumps: ti.template(), periodic: ti.template()) -> ti.i32:
         """`_steps` on the team of ``team`` CPU threads, for runs without fibres: one task per
-        thread for the whole launch. Each step's phases (the pair sweep, the spheres, with
-        clumps then the clumps) are handed out in chunks by atomic counters, with a barrier
+        thread for the whole launch. Each thread takes its share (`_team_share`) of each step's
+        phases (the pair sweep, the spheres, with clumps then the clumps), with a barrier
         after each: a phase reads what the one before wrote. Each pair, sphere and clump is
         computed by one thread, in the order of `_step`: the same results, bit for bit.
         Returns the steps done, or -1 when the team did not meet at a barrier (its threads
