@@ -51,10 +51,9 @@ device once per chunk) and works only at list builds. On one CPU thread all step
 builds run in one launch (`_steps`, a serial loop). On several CPU threads, without fibres,
 so do they: one task per thread for the whole launch, each thread with the same share of each
 step's pairs, spheres and clumps, a barrier after each phase (`_steps_team`). Otherwise each
-step is one
-launch of parallel loops (`_step`). All run the same functions in the same order, each pair,
-sphere and clump on one thread; with Taichi's fast math off (`kernels.init_taichi`) they give
-the same bits.
+step is one launch of parallel loops (`_step`). All run the same functions in the same order,
+each pair, sphere and clump on one thread; with Taichi's fast math off (`kernels.init_taichi`)
+they give the same bits.
 
 The deck moves rigidly: the host passes its pose (rotation matrix Rd, translation u about the
 centre c) and rates (u', w) for each step; a point fixed to the deck at rest position X is at
@@ -180,7 +179,7 @@ class Engine:
         self.on_cpu = cfg.arch == ti.cpu
         # CPU threads that share one launch of many steps (`_steps_team`)
         self.team = 1
-        if cfg.arch == ti.cpu and not cfg.make_cpu_multithreading_loop:
+        if self.on_cpu and not cfg.make_cpu_multithreading_loop:
             self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
         # the team's barrier: rows ARRIVED, GENERATION and FAILED, each counter in a 64-byte
         # row of its own, away from the fields every sphere reads (a spinning thread would
