@@ -967,9 +967,9 @@ class Engine:
         With ``batched`` the steps between two list builds run in one kernel launch, on one
         CPU thread or on the team of threads (`_steps_team`), which ends early after a step
         that broke a bond; otherwise one launch per step (Python launch overhead is ~0.1-0.3
-        ms). Step hooks run after each launch. Force or
-        integrate hooks and timing mode launch the phases of each step separately. All paths
-        do the same operations in the same order: the same results, bit for bit.
+        ms). Step hooks run after each launch. Force or integrate hooks and timing mode launch
+        the phases of each step separately. All paths do the same operations in the same
+        order: the same results, bit for bit.
         """
         poses = np.ascontiguousarray(poses, dtype=np.float64).reshape(-1, 12)
         for first in range(0, len(poses), POSE_ROWS):

@@ -2,7 +2,7 @@
 count, spatial re-sort does not change the physics, neighbour-list overflow grows the storage and
 redoes the step, the list skips clump members and bonded fibre neighbours, each pair's two list
 entries hold its two sides' results, and a team of threads sharing one launch of many steps gives
-the bits of one launch per step."""
+the bits of one launch per step (with clumps, a periodic width and cohesion too)."""
 
 
 import numpy as np
@@ -472,3 +472,37 @@ def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
         differ = [k for k in team if not np.array_equal(team[k], other[k],
                                                        equal_nan=team[k].dtype.kind == "f")]
         assert not differ, differ
+
+
+def _periodic_cohesive_run(threads, batched):
+    """The periodic slab of tests/test_periodic.py with a cohesive (JKR) pair table: 300 steps
+    in one `advance` call, by particle id."""
+    import taichi as ti
+    import test_periodic as TP
+    from kernels import init_taichi
+
+    init_taichi(threads=threads)
+    try:
+        rng = np.random.default_rng(2)
+        n = 80
+        eng = TP._engine(n)
+        eng.set_pair_table(*(np.full((1, 1), v) for v in (1.0e8, 4.0e7, -0.3, 0.4, 0.01, 0.2)))
+        eng.batched = batched
+        x = rng.uniform([-TP.W / 2, -0.02, -0.006], [TP.W / 2, 0.02, 0.006], (n, 3))
+        TP._spheres(eng, x, rng.normal(0.0, 0.2, (n, 3)))
+        eng.advance(0.0, 1e-6, np.zeros((300, 12)))
+        return TP._by_pid(eng, "pos", "vel", "omega"), eng.launches, eng.team, eng.cohesion_reach
+    finally:
+        ti.reset()
+
+
+def test_team_of_threads_with_a_period_and_cohesion():
+    """The team with the compile-time switches of a periodic width and a cohesive pair table:
+    the bits of one launch per step and of one thread."""
+    one, launches_one, *_ = _periodic_cohesive_run(1, None)
+    team, launches, size, reach = _periodic_cohesive_run(2, None)
+    per_step, launches_b, *_ = _periodic_cohesive_run(2, False)
+    assert size == 2 and reach > 0 and launches == launches_one < 150 and launches_b == 300
+    assert np.abs(one[1]).max() > 0.1   # moving spheres, not a frozen slab
+    for x, y, z in zip(one, team, per_step):
+        assert np.array_equal(x, y) and np.array_equal(y, z)
