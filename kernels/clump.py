@@ -249,13 +249,19 @@ def wrap_clumps_func(cf: ti.template(), pos: ti.template(), x0, W):
     [m] (ti.func: call inside a kernel). A centre already inside is left bit for bit."""
     ti.loop_config(serialize=LOOPS.serial)
     for b in range(cf.count[None]):
-        x = cf.X[b][0]
-        shift = -W * ti.floor((x - x0) / W)
-        if shift != 0.0:
-            cf.X[b][0] = x + shift
-            for k in range(cf.tpl_count[cf.template[b]]):
-                i = cf.sphere_of[cf.first[b] + k]
-                pos[i][0] += shift
+        wrap_clump(cf, pos, b, x0, W)
+
+
+@ti.func
+def wrap_clump(cf: ti.template(), pos: ti.template(), b, x0, W):
+    """`wrap_clumps_func` for clump b."""
+    x = cf.X[b][0]
+    shift = -W * ti.floor((x - x0) / W)
+    if shift != 0.0:
+        cf.X[b][0] = x + shift
+        for k in range(cf.tpl_count[cf.template[b]]):
+            i = cf.sphere_of[cf.first[b] + k]
+            pos[i][0] += shift
 
 
 @ti.kernel

@@ -49,8 +49,11 @@ as before.
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
 device once per chunk) and works only at list builds. On one CPU thread all steps between two
 builds run in one launch (`_steps`, a serial loop). On several CPU threads, without fibres,
-so do they: one task per thread for the whole launch, each thread with the same share of each
-step's pairs, spheres and clumps, a barrier after each phase (`_steps_team`). Otherwise each
+one launch runs all the steps of the chunk: one task per thread for the whole launch, each
+thread with the same share of each step's pairs, spheres and clumps, a barrier after each
+phase, and the team does the list builds too, all but those that re-sort the arrays
+(`_steps_team`, `_team_rebuild`): a sleeping pool thread takes up to a millisecond to wake,
+so each launch or parallel loop of a build would cost that much. Otherwise each
 step is one launch of parallel loops (`_step`). All run the same functions in the same order,
 each pair, sphere and clump on one thread; with Taichi's fast math off (`kernels.init_taichi`)
 they give the same bits.
@@ -73,7 +76,7 @@ from kernels import LOOPS
 from kernels.contact import (hertz_mindlin, jkr_hertz_mindlin, jkr_reach, rolling_relative,
                              rolling_standard, rolling_total)
 from kernels.deck import MAX_PLATES, N_WALL_SLOTS, SLOTS_PER_PLATE, DeckGeometry, plate_contacts
-from kernels.neighbour import Neighbours, _pow2, min_image
+from kernels.neighbour import Neighbours, _pow2, _serial_scan, min_image
 from kernels.state import SPHERE_FIELDS, State
 
 ROLLING_MODELS = ("standard", "relative")
@@ -146,6 +149,7 @@ class Engine:
         self.deck_cand = ti.field(ti.i32, shape=capacity)
         self.deck_lever = 0.0   # [m] largest distance from the motion centre to a deck point
         self._deck_ref = None   # deck pose (6,) (theta, u) at the last candidate update
+        self.deck_ref = ti.Vector.field(6, ti.f64, shape=())   # the same, on the device
         self.tmp_wall_touch = ti.field(ti.i32, shape=capacity)
         self.kill_z = float(lo[2])
         cell = 2.0 * max_radius + self.skin
@@ -188,6 +192,7 @@ class Engine:
         self.team_spin_limit = ti.field(ti.i32, shape=())
         self.team_spin_limit[None] = TEAM_SPIN_LIMIT
         self.team_done = ti.field(ti.i32, shape=())
+        self.team_builds = ti.field(ti.i32, shape=())   # list builds of the last team launch
         self.grav = ti.Vector.field(3, ti.f64, shape=())
         self.kill_z_f = ti.field(ti.f64, shape=())
         self.kill_z_f[None] = self.kill_z
@@ -207,6 +212,7 @@ class Engine:
         self.timers = {"neighbours": 0.0, "contacts": 0.0, "integration": 0.0, "hooks": 0.0}
         self.timing = False
         self._need_build = True
+        self._list_unfinished = False   # the team's build overflowed the list storage
         self.steps = 0
         self.launches = 0   # step-kernel launches (steps / launches: the batching achieved)
         self.set_deck_pose()
@@ -728,22 +734,42 @@ class Engine:
 
     @ti.kernel
     def _steps_team(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32,
-                    disp_limit: ti.f64, nbr: ti.template(), hist: ti.template(),
-                    buf: ti.template(), half: ti.template(), cohesion: ti.template(),
-                    clumps: ti.template(), periodic: ti.template()) -> ti.i32:
+                    disp_limit: ti.f64, lever: ti.f64, builds_allowed: ti.i32,
+                    nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                    old_hist: ti.template(), buf: ti.template(), half: ti.template(),
+                    cohesion: ti.template(), clumps: ti.template(),
+                    periodic: ti.template()) -> ti.i32:
         """`_steps` on the team of ``team`` CPU threads, for runs without fibres: one task per
         thread for the whole launch. Each thread takes its share (`_team_share`) of each step's
         phases (the pair sweep, the spheres, with clumps then the clumps), with a barrier
         after each: a phase reads what the one before wrote. Each pair, sphere and clump is
         computed by one thread, in the order of `_step`: the same results, bit for bit.
-        Returns the steps done, or -1 when the team did not meet at a barrier (its threads
-        were not all running: the state is then half a step on)."""
+
+        Before a step that needs a list build (the host's test in `advance`: the Verlet limit
+        ``disp_limit`` [m], or the deck half a skin from its pose at the last build, ``lever``
+        [m] as in `_deck_travel`) the team builds the list itself (`_team_rebuild`), up to
+        ``builds_allowed`` times (the host does the builds that re-sort). It stops before a
+        build it may not do, or that overflowed the list storage (``nb.overflow``: the host
+        grows it and finishes the build). Returns the steps done, or -1 when the team did
+        not meet at a barrier (its threads were not all running: the state is then half a
+        step on); ``team_builds`` holds the builds done."""
         self.team_sync[ARRIVED, 0] = 0
         self.team_sync[FAILED, 0] = 0
+        self.team_builds[None] = 0
         ti.loop_config(block_dim=1)
         for member in range(ti.static(self.team)):
             done = 0
+            builds = 0
             for k in range(count):
+                # max_disp2 is final here, the same for every thread, until the next sphere loop
+                if (2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit
+                        or self._travel(row0 + k, lever) >= 0.5 * self.nb.skin_f[None]):
+                    if builds == builds_allowed:
+                        break
+                    if self._team_rebuild(member, row0 + k, n, nbr, hist, old_nbr, old_hist,
+                                          buf, half, clumps, periodic):
+                        break
+                    builds += 1
                 if member == 0:
                     self._pose_row(row0 + k)   # read only after the barrier below
                 c0, c1 = self._team_share(member, self.nb.n_half[None])
@@ -764,14 +790,117 @@ class Engine:
                     if self._team_barrier():
                         break
                 done = k + 1
-                # max_disp2 is final here, the same for every thread, until the next sphere loop
-                if 2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit:
-                    break
             if member == 0:
                 self.team_done[None] = done
+                self.team_builds[None] = builds
         if self.team_sync[FAILED, 0]:
             self.team_done[None] = -1
         return self.team_done[None]
+
+    @ti.func
+    def _travel(self, row, lever):
+        """`_deck_travel` of pose-table row ``row`` from ``deck_ref`` [m]."""
+        dth = 0.0
+        du = 0.0
+        for c in ti.static(range(3)):
+            a = self.pose_table[row, c] - self.deck_ref[None][c]
+            b = self.pose_table[row, 3 + c] - self.deck_ref[None][3 + c]
+            dth += a * a
+            du += b * b
+        return ti.sqrt(du) + ti.sqrt(dth) * lever
+
+    @ti.func
+    def _team_rebuild(self, member, row, n, nbr: ti.template(), hist: ti.template(),
+                      old_nbr: ti.template(), old_hist: ti.template(), buf: ti.template(),
+                      half: ti.template(), clumps: ti.template(), periodic: ti.template()):
+        """`rebuild` without a re-sort, then `_deck_candidates` for pose row ``row``, by the
+        team: the same functions on the same items, so the same list and candidates. The
+        parallel phases split their items among the team (`_team_share`), member 0 runs
+        the serial ones (prefix sums, the counting sort's fill), a barrier after each phase.
+        Returns 1 when the team must stop: a barrier failed, or the list does not fit its
+        storage (``nb.overflow``; the old list is saved and the grids are filled)."""
+        nb = self.nb
+        stop = 0
+        for _ in range(1):   # a block to break out of
+            if ti.static(periodic):
+                W = nb.period_f[None]
+                c0, c1 = self._team_share(member, n)
+                for i in range(c0, c1):
+                    self._wrap_one(i, -0.5 * W, W)
+                if ti.static(clumps):
+                    cf = self.body_steps.cf
+                    c0, c1 = self._team_share(member, cf.count[None])
+                    for b in range(c0, c1):
+                        clump_kernels.wrap_clump(cf, self.state.pos, b, -0.5 * W, W)
+                stop = self._team_barrier()
+                if stop:
+                    break
+            # save the list (`Neighbours.save_old`) and empty the buckets
+            c0, c1 = self._team_share(member, n + 1)
+            for i in range(c0, c1):
+                nb.old_off[i] = nb.off[i]
+            c0, c1 = self._team_share(member, nb.total[None])
+            for k in range(c0, c1):
+                nb.save_old_entry(k, nbr, hist, old_nbr, old_hist)
+            for grid in ti.static(nb.grids()):
+                c0, c1 = self._team_share(member, ti.static(grid.n_used + 1))
+                for b in range(c0, c1):
+                    grid.count[b] = 0
+            stop = self._team_barrier()
+            if stop:
+                break
+            for grid in ti.static(nb.grids()):   # `Neighbours.bin`
+                c0, c1 = self._team_share(member, n)
+                for i in range(c0, c1):
+                    grid.bin_one(i, ti.static(grid.n_used), nb.small_radius_f[None], periodic)
+            stop = self._team_barrier()
+            if stop:
+                break
+            if member == 0:
+                for grid in ti.static(nb.grids()):
+                    _serial_scan(grid.count, grid.start, ti.static(grid.n_used + 1))
+                    for i in range(n):
+                        grid.place_one(i)
+            stop = self._team_barrier()
+            if stop:
+                break
+            c0, c1 = self._team_share(member, n)   # `Neighbours.build_lists`
+            for i in range(c0, c1):
+                nb.count_one(i, nbr, hist, old_nbr, old_hist, periodic, ti.static(nb.two_level),
+                             True)
+            stop = self._team_barrier()
+            if stop:
+                break
+            if member == 0:
+                nb.count_total(n, ti.static(nbr.shape[0]))
+            stop = self._team_barrier()
+            if stop or nb.overflow[None]:
+                stop = 1
+                break
+            for i in range(c0, c1):
+                nb.fill_one(i, nbr, hist, old_nbr, old_hist, periodic, ti.static(nb.two_level))
+            stop = self._team_barrier()
+            if stop:
+                break
+            for i in range(c0, c1):
+                nb.mirror_one(i, nbr, buf)
+            stop = self._team_barrier()
+            if stop:
+                break
+            if member == 0:
+                nb.half_total(n)
+                nb.max_disp2[None] = 0.0
+                self._pose_row(row)
+                self.deck_ref[None] = ti.Vector([self.pose_table[row, c]
+                                                 for c in ti.static(range(6))])
+            stop = self._team_barrier()
+            if stop:
+                break
+            for i in range(c0, c1):
+                nb.half_one(i, nbr, hist, buf, half)
+                self._deck_candidates_of(i, nb.skin_f[None])
+            stop = self._team_barrier()
+        return stop
 
     @ti.func
     def _team_share(self, member, total):
@@ -826,30 +955,36 @@ class Engine:
         within R + margin now (margin = skin: the sphere moves < skin/2 and the deck < skin/2
         between builds, both enforced by the host)."""
         self._set_pose(th0, th1, th2, u0, u1, u2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.deck_ref[None] = ti.Vector([th0, th1, th2, u0, u1, u2])
+        ti.loop_config(serialize=LOOPS.serial)
+        for i in range(n):
+            self._deck_candidates_of(i, margin)
+
+    @ti.func
+    def _deck_candidates_of(self, i, margin):
+        """`_deck_candidates` of sphere i, for the deck pose of the pose fields."""
         s = self.state
         g = self.deck
         Rd = self.pose_R[None]
         centre = self.pose_c[None]
         x_cen = centre + self.pose_u[None]
-        ti.loop_config(serialize=LOOPS.serial)
-        for i in range(n):
-            cand = 0
-            if s.alive[i]:
-                rr = s.radius[i] + margin
-                p_d = centre + Rd.transpose() @ (s.pos[i] - x_cen)
-                for pl in range(g.n_plates[None]):
-                    rot = g.rot[pl]
-                    p_l = rot.transpose() @ (p_d - g.origin[pl])
-                    n1, d1, n2, d2 = plate_contacts(p_l, rr, g.half_len[pl], g.half_wid[pl],
-                                                    g.thick[pl], g.hole_r[pl], g.pitch[pl],
-                                                    g.pattern[pl])
-                    if d1 < rr or d2 < rr:
-                        cand |= 3 << (pl * SLOTS_PER_PLATE)
-                for wl in range(g.n_walls[None]):
-                    dq = (p_d - g.wall_point[wl]).dot(g.wall_normal[wl])
-                    if dq < rr and dq > -margin:
-                        cand |= 1 << (MAX_PLATES * SLOTS_PER_PLATE + wl)
-            self.deck_cand[i] = cand
+        cand = 0
+        if s.alive[i]:
+            rr = s.radius[i] + margin
+            p_d = centre + Rd.transpose() @ (s.pos[i] - x_cen)
+            for pl in range(g.n_plates[None]):
+                rot = g.rot[pl]
+                p_l = rot.transpose() @ (p_d - g.origin[pl])
+                n1, d1, n2, d2 = plate_contacts(p_l, rr, g.half_len[pl], g.half_wid[pl],
+                                                g.thick[pl], g.hole_r[pl], g.pitch[pl],
+                                                g.pattern[pl])
+                if d1 < rr or d2 < rr:
+                    cand |= 3 << (pl * SLOTS_PER_PLATE)
+            for wl in range(g.n_walls[None]):
+                dq = (p_d - g.wall_point[wl]).dot(g.wall_normal[wl])
+                if dq < rr and dq > -margin:
+                    cand |= 1 << (MAX_PLATES * SLOTS_PER_PLATE + wl)
+        self.deck_cand[i] = cand
 
     @ti.kernel
     def _integrate(self, n: ti.i32, dt: ti.f64) -> ti.f64:
@@ -873,16 +1008,21 @@ class Engine:
     def _wrap(self, n: ti.i32, clumps: ti.template()):
         """Periodic width: x of free and fibre spheres back into [-W/2, W/2); a clump's centre
         likewise, its members shifted with it (the scatter keeps them at centre + arm)."""
-        s = self.state
         W = self.nb.period_f[None]
         x0 = -0.5 * W
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
-            if s.body[i] < 0:
-                x = s.pos[i][0]
-                s.pos[i][0] = x - W * ti.floor((x - x0) / W)
+            self._wrap_one(i, x0, W)
         if ti.static(clumps):
-            clump_kernels.wrap_clumps_func(self.body_steps.cf, s.pos, x0, W)
+            clump_kernels.wrap_clumps_func(self.body_steps.cf, self.state.pos, x0, W)
+
+    @ti.func
+    def _wrap_one(self, i, x0, W):
+        """`_wrap` for sphere i, if it is free or in a fibre (clump members follow their clump)."""
+        s = self.state
+        if s.body[i] < 0:
+            x = s.pos[i][0]
+            s.pos[i][0] = x - W * ti.floor((x - x0) / W)
 
     @ti.kernel
     def _inverse_perm(self, n: ti.i32):
@@ -909,31 +1049,47 @@ class Engine:
             self.wall_touch[k] = self.tmp_wall_touch[k]
 
     # ------------------------------------------------------------------ host
-    def rebuild(self):
-        """Rebuild the grid and the Verlet list (re-sorting now and then), growing on overflow."""
+    def rebuild(self, list_only=False):
+        """Rebuild the grid and the Verlet list (re-sorting now and then), growing on overflow.
+        ``list_only``: the team's build found the storage too small (`_steps_team`); its wrap,
+        saved list and grids stand, only the list is built."""
         nb = self.nb
         n = self.state.n
-        if self.periodic:
-            bodies = self.body_steps
-            self._wrap(n, bodies is not None and bodies.cf is not None)
-        nb.save_old()
-        nb.bin()
-        # clump/fibre kernels index member spheres: re-sort only if they follow (permute_hooks)
-        follows = self.permute_hooks or not (self.has_bodies or self.has_chains)
-        resort = self.resort_every > 0 and follows and nb.builds % self.resort_every == 0
-        if resort:
-            nb._cell_order_perm(n)
-            self._permute(n)
+        resort = False
+        if not list_only:
+            if self.periodic:
+                bodies = self.body_steps
+                self._wrap(n, bodies is not None and bodies.cf is not None)
+            nb.save_old()
             nb.bin()
-            if self.permute_hooks:
-                self._inverse_perm(n)
-                for hook in self.permute_hooks:
-                    hook(self, self.new_index)
+            resort = self._resort_due()
+            if resort:
+                nb._cell_order_perm(n)
+                self._permute(n)
+                nb.bin()
+                if self.permute_hooks:
+                    self._inverse_perm(n)
+                    for hook in self.permute_hooks:
+                        hook(self, self.new_index)
         ok, total = nb.build_lists(resorted=resort)
         while not ok:
             nb.grow(total)
             ok, total = nb.build_lists(resorted=resort)
         self._need_build = False
+
+    def _resort_due(self):
+        """True when the next list build re-sorts the arrays (every ``resort_every`` builds;
+        with clumps or fibres only if permute hooks make their kernels follow)."""
+        follows = self.permute_hooks or not (self.has_bodies or self.has_chains)
+        return bool(self.resort_every > 0 and follows
+                    and self.nb.builds % self.resort_every == 0)
+
+    def _builds_before_resort(self):
+        """List builds before the next one that re-sorts (all of them: 2^30)."""
+        follows = self.permute_hooks or not (self.has_bodies or self.has_chains)
+        if self.resort_every > 0 and follows:
+            return -self.nb.builds % self.resort_every
+        return 1 << 30
 
     def _deck_travel(self, poses):
         """Upper bound of how far any deck point moved since the last candidate update [m], for
@@ -998,29 +1154,43 @@ class Engine:
         while row < len(block):
             t0 = self._tic()
             n = self.state.n
-            if (self._need_build or 2.0 * math.sqrt(self._disp2) >= disp_limit
-                    or travel[row] >= half_skin):
-                self.rebuild()
+            if (self._need_build or self._list_unfinished
+                    or 2.0 * math.sqrt(self._disp2) >= disp_limit or travel[row] >= half_skin):
+                self.rebuild(list_only=self._list_unfinished)
+                self._list_unfinished = False
                 self._disp2 = 0.0
                 self._deck_ref = block[row, 0:6].copy()
                 self._deck_candidates(n, self.skin, *block[row, 0:6].tolist())
                 travel = self._deck_travel(block)
             self._toc("neighbours", t0)
-            if batched:   # up to the first pose that moved the deck half a skin
+            if batched and teamed:   # the team builds the lists itself
+                nb = self.nb
+                done = self._steps_team(n, dt, row, len(block) - row, disp_limit,
+                                        self.deck_lever, self._builds_before_resort(),
+                                        nb.nbr, nb.hist, nb.old_nbr, nb.old_hist, nb.buf,
+                                        nb.half, flags[0], flags[2], flags[3])
+                if done < 0:
+                    raise RuntimeError(
+                        f"the {self.team} CPU threads of a step did not all run at once (a "
+                        f"barrier waited {self.team_spin_limit[None]} spins); run on fewer "
+                        "threads (--threads) or on a less busy machine")
+                built = self.team_builds[None]
+                if built:
+                    nb.builds += built
+                    nb.n_pairs = nb.total[None]
+                    self._deck_ref = self.deck_ref.to_numpy()
+                    travel = self._deck_travel(block)
+                self._list_unfinished = bool(nb.overflow[None])
+                # no step done: the first needed a build the team may not do (a re-sort)
+                self._need_build = done == 0
+                self._disp2 = nb.max_disp2[None]
+            elif batched:   # up to the first pose that moved the deck half a skin
                 ahead = np.flatnonzero(travel[row:] >= half_skin)
                 count = int(ahead[0]) if len(ahead) else len(block) - row
                 lists = (self.nb.nbr, self.nb.hist, self.nb.buf, self.nb.half)
-                if teamed:
-                    done = self._steps_team(n, dt, row, count, disp_limit, *lists, flags[0],
-                                            flags[2], flags[3])
-                    if done < 0:
-                        raise RuntimeError(
-                            f"the {self.team} CPU threads of a step did not all run at once (a "
-                            f"barrier waited {self.team_spin_limit[None]} spins); run on fewer "
-                            "threads (--threads) or on a less busy machine")
-                else:
-                    done = self._steps(n, dt, row, count, disp_limit, *lists, *flags)
+                done = self._steps(n, dt, row, count, disp_limit, *lists, *flags)
                 self._disp2 = self.nb.max_disp2[None]
+            if batched:
                 for hook in self.step_hooks:
                     hook(self, t + (row + done - 1) * dt, dt)
             else:

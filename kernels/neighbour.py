@@ -247,25 +247,12 @@ class CellGrid:
     def _bin(self, n: ti.i32, n_used: ti.i32, small_radius: ti.f64, periodic: ti.template()):
         """Integer atomic counts, a prefix sum and a fill over the n_used buckets of the box
         (not the whole storage), so a bucket lists its spheres in index order."""
-        s = self.state
         ti.loop_config(serialize=LOOPS.serial)
         for b in range(n_used + 1):
             self.count[b] = 0
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
-            b = n_used
-            if s.alive[i]:
-                c = self.flat(self.cell_of(s.pos[i], periodic))
-                small = s.radius[i] <= small_radius
-                if ti.static(self.layout == ALL_SPHERES):
-                    b = c
-                if ti.static(self.layout == LARGE_SMALL):
-                    b = 2 * c + ti.cast(small, ti.i32)
-                if ti.static(self.layout == SMALL_ONLY):
-                    if small:
-                        b = c
-            self.bucket[i] = b
-            ti.atomic_add(self.count[b], 1)
+            self.bin_one(i, n_used, small_radius, periodic)
         exclusive_scan(self.count, self.start, n_used + 1, self.chunk_sum, self.chunk_off,
                        self.parallel)
         if ti.static(self.parallel):
@@ -291,9 +278,33 @@ class CellGrid:
         else:
             ti.loop_config(serialize=True)
             for i in range(n):
-                b = self.bucket[i]
-                self.spheres[self.start[b + 1] - self.count[b]] = i
-                self.count[b] -= 1
+                self.place_one(i)
+
+    @ti.func
+    def bin_one(self, i, n_used, small_radius, periodic: ti.template()):
+        """Sphere i's bucket (n_used: not alive), counted by an integer atomic."""
+        s = self.state
+        b = n_used
+        if s.alive[i]:
+            c = self.flat(self.cell_of(s.pos[i], periodic))
+            small = s.radius[i] <= small_radius
+            if ti.static(self.layout == ALL_SPHERES):
+                b = c
+            if ti.static(self.layout == LARGE_SMALL):
+                b = 2 * c + ti.cast(small, ti.i32)
+            if ti.static(self.layout == SMALL_ONLY):
+                if small:
+                    b = c
+        self.bucket[i] = b
+        ti.atomic_add(self.count[b], 1)
+
+    @ti.func
+    def place_one(self, i):
+        """Sphere i into the last free slot of its bucket: called for i = 0, 1, ... in turn
+        (serially) after the prefix sum, it lists each bucket's spheres in index order."""
+        b = self.bucket[i]
+        self.spheres[self.start[b + 1] - self.count[b]] = i
+        self.count[b] -= 1
 
 
 def two_level_split(radii, skin, max_radius):
@@ -454,8 +465,14 @@ class Neighbours:
             self.old_off[i] = self.off[i]
         ti.loop_config(serialize=LOOPS.serial)
         for k in range(n_pairs):
-            old_nbr[k] = nbr[k]
-            old_hist[k] = hist[k]
+            self.save_old_entry(k, nbr, hist, old_nbr, old_hist)
+
+    @ti.func
+    def save_old_entry(self, k, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                       old_hist: ti.template()):
+        """Entry k of the list into the previous list (the source of the history transfer)."""
+        old_nbr[k] = nbr[k]
+        old_hist[k] = hist[k]
 
     @ti.func
     def _consider(self, i, xi, ri, skin, j, cnt, write: ti.template(), nbr: ti.template(),
@@ -546,22 +563,32 @@ class Neighbours:
     def _count(self, n: ti.i32, pair_capacity: ti.i32, nbr: ti.template(), hist: ti.template(),
                old_nbr: ti.template(), old_hist: ti.template(), periodic: ti.template(),
                two_level: ti.template(), identity: ti.template()) -> ti.i32:
-        if ti.static(identity):   # not re-sorted: sphere i was sphere i at the last build
-            ti.loop_config(serialize=LOOPS.serial)
-            for i in range(n):
-                self.perm[i] = i
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
-            c = 0
-            if self.state.alive[i]:
-                c = self._scan_neighbours(i, KEEP, nbr, hist, old_nbr, old_hist, periodic, two_level)
-            self.nbr_count[i] = c
+            self.count_one(i, nbr, hist, old_nbr, old_hist, periodic, two_level, identity)
+        return self.count_total(n, pair_capacity)
+
+    @ti.func
+    def count_one(self, i, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                  old_hist: ti.template(), periodic: ti.template(), two_level: ti.template(),
+                  identity: ti.template()):
+        """Counting pass of sphere i: its neighbours counted and its first KEPT kept; with
+        ``identity`` (not re-sorted: sphere i was sphere i at the last build) also perm[i]."""
+        if ti.static(identity):
+            self.perm[i] = i
+        c = 0
+        if self.state.alive[i]:
+            c = self._scan_neighbours(i, KEEP, nbr, hist, old_nbr, old_hist, periodic, two_level)
+        self.nbr_count[i] = c
+
+    @ti.func
+    def count_total(self, n, pair_capacity):
+        """After the counting pass (serial part): the row offsets, the total and the overflow
+        flag (total > pair_capacity). Returns the total."""
         exclusive_scan(self.nbr_count, self.off, n, self.grid.chunk_sum, self.grid.chunk_off,
                        self.grid.parallel)
         self.total[None] = self.off[n]
-        self.overflow[None] = 0
-        if self.off[n] > pair_capacity:
-            self.overflow[None] = 1
+        self.overflow[None] = ti.cast(self.off[n] > pair_capacity, ti.i32)
         return self.off[n]
 
     @ti.kernel
@@ -599,22 +626,29 @@ class Neighbours:
               old_hist: ti.template(), buf: ti.template(), half: ti.template(),
               periodic: ti.template(), two_level: ti.template()):
         """Write the list counted by `_count`, then index its mirrors (one launch: the second
-        loop starts when the first has finished). A sphere's neighbours come from ``kept``, in
-        the order of the scan, unless it has more than KEPT: then it scans again."""
+        loop starts when the first has finished)."""
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
-            if self.state.alive[i]:
-                c = self.nbr_count[i]
-                if c <= KEPT:
-                    for q in range(c):
-                        self._list_entry(i, self.kept[i * KEPT + q], q, nbr, hist, old_nbr,
-                                         old_hist)
-                else:
-                    self._scan_neighbours(i, FILL, nbr, hist, old_nbr, old_hist, periodic,
-                                          two_level)
-            self.x_ref[i] = self.state.pos[i]
+            self.fill_one(i, nbr, hist, old_nbr, old_hist, periodic, two_level)
         self.max_disp2[None] = 0.0
         self._mirror_loop(n, nbr, hist, buf, half)
+
+    @ti.func
+    def fill_one(self, i, nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                 old_hist: ti.template(), periodic: ti.template(), two_level: ti.template()):
+        """Sphere i's row of the list counted by `count_one` and its reference position. Its
+        neighbours come from ``kept``, in the order of the scan, unless it has more than KEPT:
+        then it scans again."""
+        if self.state.alive[i]:
+            c = self.nbr_count[i]
+            if c <= KEPT:
+                for q in range(c):
+                    self._list_entry(i, self.kept[i * KEPT + q], q, nbr, hist, old_nbr,
+                                     old_hist)
+            else:
+                self._scan_neighbours(i, FILL, nbr, hist, old_nbr, old_hist, periodic,
+                                      two_level)
+        self.x_ref[i] = self.state.pos[i]
 
     @ti.kernel
     def _mirror(self, n: ti.i32, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
@@ -624,37 +658,54 @@ class Neighbours:
     @ti.func
     def _mirror_loop(self, n, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                      half: ti.template()):
-        """buf[k].mirror: for entry k (i -> j), the entry j -> i (the list holds every pair
-        from both sides; the higher-indexed sphere finds it and writes both). Then the half
+        """buf[k].mirror: for entry k (i -> j), the entry j -> i (`mirror_one`). Then the half
         list (``half``, ``n_half``): the entries with j > i in list order, placed by a count and
-        a prefix sum (no atomics, so the same list for any thread count), each flagged in
-        ``buf.touch`` when it carries a history; the other entries are not flagged."""
+        a prefix sum (no atomics, so the same list for any thread count; `half_one`)."""
         ti.loop_config(serialize=LOOPS.serial)
         for i in range(n):
-            count = 0
-            for k in range(self.off[i], self.off[i + 1]):
-                j = nbr[k]
-                if j < i:
-                    for q in range(self.off[j], self.off[j + 1]):
-                        if nbr[q] == i:
-                            buf[k].mirror = q
-                            buf[q].mirror = k   # j's entry: written by this sphere only
-                else:
-                    count += 1
-            self.half_count[i] = count
+            self.mirror_one(i, nbr, buf)
+        self.half_total(n)
+        ti.loop_config(serialize=LOOPS.serial)
+        for i in range(n):
+            self.half_one(i, nbr, hist, buf, half)
+
+    @ti.func
+    def mirror_one(self, i, nbr: ti.template(), buf: ti.template()):
+        """The mirrors of sphere i's entries toward lower-indexed spheres (the list holds every
+        pair from both sides; the higher-indexed sphere finds it and writes both), and the count
+        of its entries with j > i."""
+        count = 0
+        for k in range(self.off[i], self.off[i + 1]):
+            j = nbr[k]
+            if j < i:
+                for q in range(self.off[j], self.off[j + 1]):
+                    if nbr[q] == i:
+                        buf[k].mirror = q
+                        buf[q].mirror = k   # j's entry: written by this sphere only
+            else:
+                count += 1
+        self.half_count[i] = count
+
+    @ti.func
+    def half_total(self, n):
+        """Serial part of the half list: each sphere's first position in it, and its length."""
         exclusive_scan(self.half_count, self.half_off, n, self.grid.chunk_sum, self.grid.chunk_off,
                        self.grid.parallel)
-        ti.loop_config(serialize=LOOPS.serial)
-        for i in range(n):
-            c = self.half_off[i]
-            for k in range(self.off[i], self.off[i + 1]):
-                # a carried history is flagged, so the step resets it if the pair is apart
-                buf[k].touch = ti.cast(nbr[k] > i and (hist[k] != 0.0).any(), ti.i32)
-                if nbr[k] > i:
-                    half[c].k = k
-                    half[c].i = i
-                    c += 1
         self.n_half[None] = self.half_off[n]
+
+    @ti.func
+    def half_one(self, i, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
+                 half: ti.template()):
+        """Sphere i's entries with j > i into the half list, each flagged in ``buf.touch`` when
+        it carries a history (the step then resets it if the pair is apart); the other entries
+        are not flagged."""
+        c = self.half_off[i]
+        for k in range(self.off[i], self.off[i + 1]):
+            buf[k].touch = ti.cast(nbr[k] > i and (hist[k] != 0.0).any(), ti.i32)
+            if nbr[k] > i:
+                half[c].k = k
+                half[c].i = i
+                c += 1
 
     # ------------------------------------------------------------------- host
     def fields(self):
@@ -666,11 +717,13 @@ class Neighbours:
         n = self.state.n
         self._save_old(n, self.n_pairs, *self.fields())
 
+    def grids(self):
+        """The cell grids: the coarse one, then the fine one if there are two levels."""
+        return (self.grid, self.fine) if self.two_level else (self.grid,)
+
     def bin(self):
-        n = self.state.n
-        self.grid.bin(n, self.small_radius, self.periodic)
-        if self.two_level:
-            self.fine.bin(n, self.small_radius, self.periodic)
+        for grid in self.grids():
+            grid.bin(self.state.n, self.small_radius, self.periodic)
 
     def build_lists(self, resorted=False):
         """Count, check capacity, fill. Returns False (and sets `overflow`) when the storage was

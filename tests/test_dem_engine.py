@@ -111,6 +111,23 @@ def test_team_of_threads_gives_the_bits_of_one_launch_per_step():
         assert np.array_equal(x, y) and np.array_equal(y, z)
 
 
+def test_team_builds_the_lists_and_the_host_finishes_a_build_that_overflows():
+    """Without re-sorts the team also does the list builds (`_team_rebuild`): one launch for
+    3000 steps, plus one per build that found the list storage full (66 entries at the first
+    build, 128 stored, 190 needed as the bed settles); the host grows the storage and finishes
+    that build. The bits of one launch per step and of one thread, where the host does every
+    build."""
+    run = dict(resort_every=0, pair_capacity=66, steps=3000)
+    team, (grows, builds, n_pairs, launches, size) = _bed_state(threads=2, **run)
+    one, (grows_a, builds_a, n_pairs_a, launches_a, _) = _bed_state(threads=1, **run)
+    per_step, (grows_b, builds_b, *_) = _bed_state(threads=2, batched=False, **run)
+    assert size == 2 and builds == builds_a == builds_b == launches_a > 20
+    assert n_pairs == n_pairs_a > 128 and grows == grows_a == grows_b >= 1
+    assert launches == 1 + grows
+    for x, y, z in zip(team, one, per_step):
+        assert np.array_equal(x, y) and np.array_equal(x, z)
+
+
 def test_team_that_cannot_meet_fails_loudly(monkeypatch):
     """A team of more threads than Taichi runs at once would wait at its first barrier for
     ever: after the spin limit the step fails with a clear error instead of hanging."""
@@ -444,30 +461,37 @@ def test_one_launch_batches_equal_one_launch_per_step(taichi):
 
 
 def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
-    """Clumps on two threads, fed and removed: the team's third phase (each clump integrated by
-    one thread, its members' displacements tracked) gives the bits of one launch per step on two
-    threads and of one thread's batches, in as many launches as the latter."""
+    """Clumps on two threads, fed and removed, on a vibrating deck: the team's third phase (each
+    clump integrated by one thread, its members' displacements tracked) and its own list builds
+    (a re-sort every third build is the host's) give the bits of one launch per step on two
+    threads and of one thread's batches, in fewer launches than the latter."""
+    import dataclasses
+
     import taichi as ti
     import test_checkpoint as TC
     from kernels import init_taichi
     from pipeline import checkpoint as CK
 
+    sc = TC.scenario(kinds=("db", "rt"))
+    sc = dataclasses.replace(sc, dem=dataclasses.replace(sc.dem, resort_every=3))
     runs = []
     for threads, batched in ((2, None), (2, False), (1, None)):
         init_taichi(threads=threads)
         try:
-            sim = Simulation(TC.scenario(kinds=("db", "rt")), **TC.CAPS)
+            sim = Simulation(sc, **TC.CAPS)
             sim.engine.batched = batched
             sim.add_feed([0.0005, 0.0022], "db", 2, *TC.BOX, velocity=(0, 0, -0.3), seed=5)
             sim.advance(150)
             sim.remove([TC._ids(sim, "db")[0]])
             sim.advance(150)
             runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
-                         sim.bodies.cf.count[None]))
+                         sim.bodies.cf.count[None], sim.engine.nb.builds))
         finally:
             ti.reset()
-    (team, launches, size, clumps), (per_step, launches_b, _, _), (one, launches_c, _, _) = runs
-    assert size == 2 and clumps >= 4 and launches == launches_c < 60 and launches_b == 300
+    (team, launches, size, clumps, builds), (per_step, launches_b, _, _, builds_b), \
+        (one, launches_c, _, _, builds_c) = runs
+    assert size == 2 and clumps >= 4 and launches_b == 300 and builds == builds_b == builds_c
+    assert launches < launches_c == builds_c < 60
     for other in (per_step, one):
         differ = [k for k in team if not np.array_equal(team[k], other[k],
                                                        equal_nan=team[k].dtype.kind == "f")]
@@ -491,7 +515,8 @@ def _periodic_cohesive_run(threads, batched):
         x = rng.uniform([-TP.W / 2, -0.02, -0.006], [TP.W / 2, 0.02, 0.006], (n, 3))
         TP._spheres(eng, x, rng.normal(0.0, 0.2, (n, 3)))
         eng.advance(0.0, 1e-6, np.zeros((300, 12)))
-        return TP._by_pid(eng, "pos", "vel", "omega"), eng.launches, eng.team, eng.cohesion_reach
+        return (TP._by_pid(eng, "pos", "vel", "omega"), eng.launches, eng.team,
+                eng.cohesion_reach, eng.nb.builds)
     finally:
         ti.reset()
 
@@ -499,10 +524,12 @@ def _periodic_cohesive_run(threads, batched):
 def test_team_of_threads_with_a_period_and_cohesion():
     """The team with the compile-time switches of a periodic width and a cohesive pair table:
     the bits of one launch per step and of one thread."""
-    one, launches_one, *_ = _periodic_cohesive_run(1, None)
-    team, launches, size, reach = _periodic_cohesive_run(2, None)
-    per_step, launches_b, *_ = _periodic_cohesive_run(2, False)
-    assert size == 2 and reach > 0 and launches == launches_one < 150 and launches_b == 300
+    one, launches_one, _, _, builds_one = _periodic_cohesive_run(1, None)
+    team, launches, size, reach, builds = _periodic_cohesive_run(2, None)
+    per_step, launches_b, _, _, builds_b = _periodic_cohesive_run(2, False)
+    assert size == 2 and reach > 0 and launches_b == 300
+    # one thread: a launch per list build; the team wraps and builds the lists itself
+    assert launches == 1 < launches_one == builds_one == builds == builds_b
     assert np.abs(one[1]).max() > 0.1   # moving spheres, not a frozen slab
     for x, y, z in zip(one, team, per_step):
         assert np.array_equal(x, y) and np.array_equal(y, z)
