@@ -166,12 +166,11 @@ def tangential(hist, n, vt, s_t, beta, m_star, m_slip, ft_limit, dt):
     h += vt * dt
     gamma_t = slip_damping(-2.0 * SQRT_5_6 * beta * ti.sqrt(s_t * m_star), m_slip, dt)
     ft_spring = -s_t * h
-    ft_spring_mag = ft_spring.norm()
     ft = ft_spring - gamma_t * vt
-    if ft_spring_mag > ft_limit:
-        ratio = ft_limit / ft_spring_mag
-        ft = ft_spring * ratio
-        h = -ft / s_t
+    # squares compared: the magnitude's square root only for a sliding contact
+    if ft_spring.norm_sqr() > ft_limit * ft_limit:
+        ft = ft_spring * (ft_limit / ft_spring.norm())
+        h = ft * (-1.0 / s_t)
     return ft, h
 
 
@@ -201,7 +200,7 @@ def rolling_standard(mu_r, fn, r_i, omega_i, inv_inertia_i, dt):
         mag = mu_r * fn * r_i
         if inv_inertia_i > 0.0:
             mag = ti.min(mag, w / (inv_inertia_i * dt))
-        tau = -mag * omega_i / w
+        tau = (-mag / w) * omega_i
     return tau
 
 
@@ -228,7 +227,7 @@ def rolling_total(tau, omega_i, inv_inertia_i, dt):
     out = tau
     w = omega_i.norm()
     if w > 0.0 and inv_inertia_i > 0.0:
-        e = omega_i / w
+        e = omega_i * (1.0 / w)
         along = tau.dot(e)             # < 0: against the spin
         lim = w / (inv_inertia_i * dt)
         if along < -lim:
@@ -253,7 +252,7 @@ def rolling_relative(mu_r, fn_el, R_star, omega_i, omega_j, n, inv_inertia_i, in
         inv_sum = inv_inertia_i + inv_inertia_j
         if inv_sum > 0.0:
             mag = ti.min(mag, w / (inv_sum * dt))
-        tau = -mag * w_r / w
+        tau = (-mag / w) * w_r
     return tau
 
 

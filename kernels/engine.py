@@ -312,7 +312,7 @@ class Engine:
         rsum = ra + rb
         dist = ti.sqrt(d.dot(d))
         delta = rsum - dist
-        n = d / dist
+        n = d * (1.0 / dist)   # one division, not three
         ca = ra - 0.5 * delta  # centre to contact point [m]
         cb = rb - 0.5 * delta
         wa = s.omega[a]
@@ -381,7 +381,7 @@ class Engine:
         gam = s.gamma[ma, mb]
         dist = ti.sqrt(d.dot(d))
         delta = rsum - dist
-        n = d / dist
+        n = d * (1.0 / dist)
         ca = ra - 0.5 * delta  # centre to contact point [m] (beyond the surface in a gap)
         cb = rb - 0.5 * delta
         wa = s.omega[a]
