@@ -115,11 +115,11 @@ class Engine:
         Periodic width W [m]: x is periodic over [-W/2, W/2) (module docstring); None or 0 =
         not periodic. ValueError when W holds fewer than 3 neighbour cells (2 R_max + skin).
     batched : bool or None
-        Run the steps between two list builds in one kernel launch (`advance`): on one CPU
-        thread, or on the team of all CPU threads when no sphere is in a fibre
-        (`_steps_team`); True forces it, on one thread, for fibres on several threads. None =
-        on the CPU wherever one of the two applies: it saves the per-step launch and the
-        thread pool's wake-ups.
+        Run many steps in one kernel launch (`advance`): on one CPU thread those between two
+        list builds; on the team of all CPU threads, when no sphere is in a fibre, a whole
+        pose chunk with its list builds (`_steps_team`). True forces it, on one thread, for
+        fibres on several threads. None = on the CPU wherever one of the two applies: it
+        saves the per-step launch and the thread pool's wake-ups.
     small_radius : float
         Spheres up to this radius [m] also get a fine neighbour grid (`kernels.neighbour`,
         `kernels.neighbour.two_level_split`); 0 = one grid.
