@@ -2,7 +2,8 @@
 count, spatial re-sort does not change the physics, neighbour-list overflow grows the storage and
 redoes the step, the list skips clump members and bonded fibre neighbours, each pair's two list
 entries hold its two sides' results, and a team of threads sharing one launch of many steps gives
-the bits of one launch per step (with clumps, a periodic width and cohesion too)."""
+the bits of one launch per step (with clumps, a periodic width and cohesion too), list builds
+included (two grids; a build that overflows the storage, which the host finishes)."""
 
 
 import numpy as np
@@ -283,11 +284,11 @@ def test_two_level_list_matches_brute_force(taichi, period):
     assert near[:n_s, :n_s].sum() > 200 and near[:n_s, n_s:].sum() > 50   # both kinds of pair
 
 
-def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
+def cloud_engine(parallel, period=0.0, box=(0.12, 0.08, 0.04), speed=0.0):
     """A bidisperse cloud of 630 spheres (600 of 1.5 mm, 30 of 9 mm; 40 of them dead, indices
-    shuffled) in a box of size ``box`` [m], listed by an Engine on the current backend
-    (``parallel``: the list build's path, None = the backend's default): (grid starts, grid
-    spheres, fine starts, fine spheres, offsets, list entries, half list) as arrays."""
+    shuffled) in a box of size ``box`` [m], on an Engine of the current backend (``parallel``:
+    the list build's path, None = the backend's default), moving at random velocities of up to
+    ``speed`` [m/s] per component, not re-sorted."""
     from kernels.engine import Engine
     from kernels.neighbour import parallel_scans_default, two_level_split
 
@@ -305,16 +306,49 @@ def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
     assert eng.nb.two_level
     assert eng.nb.grid.parallel == (parallel_scans_default() if parallel is None else parallel)
     eng.state.set_pair_table(*([np.zeros((1, 1))] * 5))
-    eng.set_particles(pos=pos[order], vel=np.zeros((n, 3)), omega=np.zeros((n, 3)),
-                      radius=rad[order], inv_mass=np.ones(n), inv_inertia=np.ones(n),
-                      mat=np.zeros(n, int), alive=alive)
+    eng.set_particles(pos=pos[order], vel=rng.uniform(-speed, speed, (n, 3)),
+                      omega=np.zeros((n, 3)), radius=rad[order], inv_mass=np.ones(n),
+                      inv_inertia=np.ones(n), mat=np.zeros(n, int), alive=alive)
     eng.resort_every = 0
+    return eng
+
+
+def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
+    """The lists of `cloud_engine`: (grid starts, grid spheres, fine starts, fine spheres,
+    offsets, list entries, half list) as arrays."""
+    eng = cloud_engine(parallel, period, box)
     eng.rebuild()
     nb = eng.nb
+    n = eng.state.n
     return [nb.grid.start.to_numpy()[: nb.grid.n_used + 2], nb.grid.spheres.to_numpy()[:n],
             nb.fine.start.to_numpy()[: nb.fine.n_used + 2], nb.fine.spheres.to_numpy()[:n],
             nb.off.to_numpy()[: n + 1], nb.nbr.to_numpy()[: nb.n_pairs],
             nb.half.to_numpy()["k"][: nb.n_half[None]]]
+
+
+@pytest.mark.parametrize("period", [0.0, 0.12])
+def test_team_builds_two_level_lists_with_the_bits_of_one_thread(period):
+    """The bidisperse cloud in motion (two grids, dead spheres, indices unlike the spatial
+    order), with and without a periodic width, 600 steps in one call: the team's own list
+    builds give the state of one thread, where the host does each build."""
+    import taichi as ti
+    from kernels import init_taichi
+
+    runs = []
+    for threads in (1, 2):
+        init_taichi(threads=threads)
+        try:
+            eng = cloud_engine(None, period, speed=2.0)
+            eng.set_pair_table(*(np.full((1, 1), v) for v in (1.0e8, 4.0e7, -0.3, 0.4, 0.01)))
+            eng.advance(0.0, 1e-5, np.zeros((600, 12)))
+            runs.append(([getattr(eng.state, k).to_numpy() for k in ("pos", "vel", "omega")],
+                         eng.nb.builds, eng.launches, eng.team))
+        finally:
+            ti.reset()
+    (one, builds_one, launches_one, _), (team, builds, launches, size) = runs
+    assert size == 2 and builds == builds_one == launches_one > 3 and launches == 1
+    for x, y in zip(one, team):
+        assert np.array_equal(x, y)
 
 
 def test_two_threads_build_the_one_thread_lists():
