@@ -174,11 +174,13 @@ def time_taichi(sc, state, t0, threads, steps, phase_steps=50, grid="auto", arch
         compile_s = time.perf_counter() - c0
         sim.advance(5)
         ti.sync()
+        eng = sim.engine
+        builds0 = eng.nb.builds
         w0 = time.perf_counter()
         sim.advance(steps)
         ti.sync()
         wall = time.perf_counter() - w0
-        eng = sim.engine
+        builds = eng.nb.builds - builds0
         eng.timing = True
         sim.advance(2)  # compiles the split kernels
         eng.timers = {k: 0.0 for k in eng.timers}
@@ -194,7 +196,7 @@ def time_taichi(sc, state, t0, threads, steps, phase_steps=50, grid="auto", arch
                 "compile_s": compile_s,
                 "rate": n * steps / wall, "step_ms": 1e3 * wall / steps,
                 "phase_ms": {k: 1e3 * v for k, v in phases.items()},
-                "output_ms_per_snapshot": 1e3 * out_s, "list_builds": eng.nb.builds}
+                "output_ms_per_snapshot": 1e3 * out_s, "list_builds": builds}
     finally:
         ti.reset()
 
@@ -462,8 +464,10 @@ def _bench_line(bed, n, threads, r, lr):
     where = f"threads={threads}" if r["arch"] == "cpu" else f"arch={r['arch']}"
     line = (f"N={n:6d} {where}{grid}: {r['rate'] / 1e6:6.2f} M particle-steps/s "
             f"({r['step_ms']:.2f} ms/step), compile+first step {r['compile_s']:.1f} s; "
-            f"per step [ms]: " + ", ".join(f"{k} {v:.3f}" for k, v in ph.items())
-            + f"; snapshot {r['output_ms_per_snapshot']:.1f} ms, {r['list_builds']} list builds")
+            f"{r['list_builds']} list builds; split of a step in timing mode (each phase a "
+            f"launch of its own, synchronised, slower than the timed run) [ms]: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in ph.items())
+            + f"; snapshot {r['output_ms_per_snapshot']:.1f} ms")
     if lr is not None:
         line += (f" | LIGGGHTS {lr['rate'] / 1e6:.2f} M/s, ratio taichi/liggghts "
                  f"{r['rate'] / lr['rate']:.2f}")
