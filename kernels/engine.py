@@ -502,13 +502,7 @@ class Engine:
     def _sphere_sum(self, i, dt, buf: ti.template(), integrate: ti.template()):
         """Sphere i's step of `_contact_loop`: its force and torque, then its integration."""
         s = self.state
-        g = self.deck
         zero = ti.Vector([0.0, 0.0, 0.0])
-        Rd = self.pose_R[None]
-        u = self.pose_u[None]
-        centre = self.pose_c[None]
-        du = self.pose_du[None]
-        w_deck = self.pose_w[None]
         F = ti.Vector([0.0, 0.0, 0.0])
         T = ti.Vector([0.0, 0.0, 0.0])
         Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
@@ -524,70 +518,14 @@ class Engine:
                     Tr += q
                     if q.norm_sqr() > 0.0:
                         n_roll += 1
-            # deck: plate contacts (2 slots per plate) then walls, in the deck's rest frame;
-            # one loop over slots so the wall-contact law is inlined only once
+            # deck contacts only for a candidate (most spheres are far from every deck surface
+            # until the next list build): not even the sphere's position in the deck frame
             old_touch = self.wall_touch[i]
             cand = self.deck_cand[i] | old_touch
             touch = 0
-            ri = s.radius[i]
-            x_cen = centre + u
-            p_d = centre + Rd.transpose() @ (s.pos[i] - x_cen)
-            n_pl = g.n_plates[None]
-            n2s = ti.Vector([0.0, 0.0, 1.0])
-            d2s = 1e300
-            p_l = ti.Vector([0.0, 0.0, 0.0])
-            n_slots = SLOTS_PER_PLATE * n_pl + g.n_walls[None]
-            if cand == 0:
-                n_slots = 0  # far from every deck surface until the next list build
-            for c in range(n_slots):
-                slot_bit = c
-                if c >= SLOTS_PER_PLATE * n_pl:
-                    slot_bit = MAX_PLATES * SLOTS_PER_PLATE + c - SLOTS_PER_PLATE * n_pl
-                if not (cand >> slot_bit) & 1:
-                    continue
-                nq = ti.Vector([0.0, 0.0, 1.0])
-                dq = 1e300
-                rot = ti.Matrix.identity(ti.f64, 3)
-                wmat = 0
-                slot = c
-                pl = -1
-                if c < SLOTS_PER_PLATE * n_pl:
-                    pl = c // SLOTS_PER_PLATE
-                    rot = g.rot[pl]
-                    wmat = g.plate_mat[pl]
-                    if c % SLOTS_PER_PLATE == 0:
-                        p_l = g.local(pl, p_d)
-                        n1, d1, n2, d2 = g.contacts(pl, p_l, ri)
-                        nq = n1
-                        dq = d1
-                        n2s = n2
-                        d2s = d2
-                    else:
-                        nq = n2s
-                        dq = d2s
-                else:
-                    wl = c - SLOTS_PER_PLATE * n_pl
-                    slot = MAX_PLATES * SLOTS_PER_PLATE + wl
-                    wmat = g.wall_mat[wl]
-                    nq = g.wall_normal[wl]
-                    dq = (p_d - g.wall_point[wl]).dot(nq)
-                    if dq <= 0.0:  # centre beyond the wall plane: escaped, no contact
-                        dq = 1e300
-                if dq < ri and pl >= 0 and (g.seam_lo[pl] >= 0 or g.seam_hi[pl] >= 0):
-                    keep, shared = g.seam_rule(pl, p_l, nq, dq, ri)
-                    if keep == 0:
-                        dq = 1e300  # not a point of the deck's surface (kernels.deck)
-                    elif c % SLOTS_PER_PLATE == 0 and not (old_touch >> slot) & 1:
-                        self._seam_handover(i, pl, slot, shared, old_touch, touch)
-                if dq < ri:
-                    nw = Rd @ (rot @ nq)
-                    f, t, tr = self._wall(i, nw, ri - dq, slot, wmat, dt, x_cen, du, w_deck)
-                    F += f
-                    T += t
-                    Tr += tr
-                    if tr.norm_sqr() > 0.0:
-                        n_roll += 1
-                    touch |= 1 << slot
+            if cand != 0:
+                F, T, Tr, n_roll, touch = self._deck_sum(i, cand, old_touch, dt, F, T, Tr,
+                                                         n_roll)
             ended = old_touch & ~touch
             if ended != 0:
                 for sl in range(N_WALL_SLOTS):
@@ -600,6 +538,79 @@ class Engine:
         s.torque[i] = T + Tr
         if ti.static(integrate):
             self._integrate_sphere(i, dt)
+
+    @ti.func
+    def _deck_sum(self, i, cand, old_touch, dt, F, T, Tr, n_roll):
+        """Sphere i's deck contacts, candidate slots ``cand`` (bit mask): plate contacts (2 slots
+        per plate) then walls, in the deck's rest frame, in one loop over slots so the
+        wall-contact law is inlined only once. Each adds to the sums so far: force F, torque T
+        of the tangential forces, rolling torque Tr and count of rolling torques n_roll, which
+        it returns with the mask of the slots touched."""
+        s = self.state
+        g = self.deck
+        Rd = self.pose_R[None]
+        u = self.pose_u[None]
+        centre = self.pose_c[None]
+        du = self.pose_du[None]
+        w_deck = self.pose_w[None]
+        touch = 0
+        ri = s.radius[i]
+        x_cen = centre + u
+        p_d = centre + Rd.transpose() @ (s.pos[i] - x_cen)
+        n_pl = g.n_plates[None]
+        n2s = ti.Vector([0.0, 0.0, 1.0])
+        d2s = 1e300
+        p_l = ti.Vector([0.0, 0.0, 0.0])
+        for c in range(SLOTS_PER_PLATE * n_pl + g.n_walls[None]):
+            slot_bit = c
+            if c >= SLOTS_PER_PLATE * n_pl:
+                slot_bit = MAX_PLATES * SLOTS_PER_PLATE + c - SLOTS_PER_PLATE * n_pl
+            if not (cand >> slot_bit) & 1:
+                continue
+            nq = ti.Vector([0.0, 0.0, 1.0])
+            dq = 1e300
+            rot = ti.Matrix.identity(ti.f64, 3)
+            wmat = 0
+            slot = c
+            pl = -1
+            if c < SLOTS_PER_PLATE * n_pl:
+                pl = c // SLOTS_PER_PLATE
+                rot = g.rot[pl]
+                wmat = g.plate_mat[pl]
+                if c % SLOTS_PER_PLATE == 0:
+                    p_l = g.local(pl, p_d)
+                    n1, d1, n2, d2 = g.contacts(pl, p_l, ri)
+                    nq = n1
+                    dq = d1
+                    n2s = n2
+                    d2s = d2
+                else:
+                    nq = n2s
+                    dq = d2s
+            else:
+                wl = c - SLOTS_PER_PLATE * n_pl
+                slot = MAX_PLATES * SLOTS_PER_PLATE + wl
+                wmat = g.wall_mat[wl]
+                nq = g.wall_normal[wl]
+                dq = (p_d - g.wall_point[wl]).dot(nq)
+                if dq <= 0.0:  # centre beyond the wall plane: escaped, no contact
+                    dq = 1e300
+            if dq < ri and pl >= 0 and (g.seam_lo[pl] >= 0 or g.seam_hi[pl] >= 0):
+                keep, shared = g.seam_rule(pl, p_l, nq, dq, ri)
+                if keep == 0:
+                    dq = 1e300  # not a point of the deck's surface (kernels.deck)
+                elif c % SLOTS_PER_PLATE == 0 and not (old_touch >> slot) & 1:
+                    self._seam_handover(i, pl, slot, shared, old_touch, touch)
+            if dq < ri:
+                nw = Rd @ (rot @ nq)
+                f, t, tr = self._wall(i, nw, ri - dq, slot, wmat, dt, x_cen, du, w_deck)
+                F += f
+                T += t
+                Tr += tr
+                if tr.norm_sqr() > 0.0:
+                    n_roll += 1
+                touch |= 1 << slot
+        return F, T, Tr, n_roll, touch
 
     @ti.func
     def _seam_handover(self, i, pl, slot, shared, old_touch, touch):
