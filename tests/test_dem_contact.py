@@ -100,6 +100,33 @@ def _track(sim, overlap_of, n_steps):
     return dmax, fmax, steps_in * sim.dt
 
 
+def test_slip_damping_is_the_exact_step_integral(taichi):
+    """`slip_damping` returns gamma (1 - exp(-x)) / x, x = gamma dt / m_slip, for x from 1e-9
+    to 30, against numpy's expm1 (which keeps the digits that 1 - exp(-x) cancels), within
+    the error of its two forms: below x = 1e-4 the series 1 - x/2 + x^2/6 (the first term left
+    out, x^3/24, is below 5e-14), above it 1 - exp(-x), which loses the digits of x (about
+    eps / x, 4 units of eps / x allowed); and it never exceeds m_slip / dt."""
+    from kernels.contact import slip_damping
+
+    x = np.r_[np.geomspace(1e-9, 30.0, 200), 1e-4 * (1 + np.array([-1e-12, 0.0, 1e-12]))]
+    out = taichi.field(taichi.f64, shape=len(x))
+    xs = taichi.field(taichi.f64, shape=len(x))
+    xs.from_numpy(x)
+
+    @taichi.kernel
+    def k():
+        for q in range(len(x)):
+            out[q] = slip_damping(xs[q], 1.0, 1.0)   # m_slip = dt = 1: gamma = x
+
+    k()
+    got = out.to_numpy()
+    want = -np.expm1(-x)
+    eps = np.finfo(float).eps
+    bound = np.where(x <= 1e-4, x**3 / 24 + 4 * eps, 4 * eps / np.minimum(x, 1.0))
+    assert np.all(np.abs(got - want) / want < bound)
+    assert np.all(got <= 1.0)
+
+
 def test_chung_ooi_1_two_spheres_head_on(taichi):
     """Test 1: equal spheres at +-10 m/s, glass and limestone, elastic (e = 1, mu = 0)."""
     R = 0.01
