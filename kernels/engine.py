@@ -1176,6 +1176,10 @@ class Engine:
             self._toc("neighbours", t0)
             if batched and teamed:   # the team builds the lists itself
                 nb = self.nb
+                # from the host's list length and deck pose of the last build (a checkpoint
+                # restores them on the host only)
+                nb.total[None] = nb.n_pairs
+                self.deck_ref.from_numpy(np.asarray(self._deck_ref, float))
                 done = self._steps_team(n, dt, row, len(block) - row, disp_limit,
                                         self.deck_lever, self._builds_before_resort(),
                                         nb.nbr, nb.hist, nb.old_nbr, nb.old_hist, nb.buf,

@@ -130,6 +130,37 @@ def test_resumed_clumps_and_fibres_equal_the_run_done_in_one_go(taichi, tmp_path
     assert sim_a.bodies.bf.n_broken[None] >= seen["broken"]
 
 
+def test_resumed_team_of_threads_equals_the_run_done_in_one_go(tmp_path):
+    """The settling bead bed on two threads, where the team does the list builds between the
+    host's re-sorts (every fifth build): a run restored from its checkpoint at step 1500, with
+    tangential histories in its list, gives the state of the run done in one go after 900
+    more steps. So the team starts from the restored list and deck pose, not from the fresh
+    engine's."""
+    import taichi as ti
+    from kernels import init_taichi
+    from test_dem_engine import bed
+
+    sc = bed(count=120, resort_every=5, top=0.015)
+    init_taichi(threads=2)
+    try:
+        sim_a = Simulation(sc)
+        sim_a.advance(1500)
+        data = CK.load(CK.save(tmp_path / "ck.npz", CK.engine_state(sim_a)))
+        n_pairs = int(data["host"][1])
+        assert np.any(data["nb.hist"][:n_pairs] != 0)
+        sim_a.advance(900)
+        sim_b = Simulation(sc)
+        CK.restore_engine(sim_b, data)
+        sim_b.advance(900)
+        assert sim_a.engine.team == 2 and sim_a.engine.launches < sim_a.engine.nb.builds / 2
+        fa, fb = CK.engine_state(sim_a), CK.engine_state(sim_b)
+        differ = [k for k in fa
+                  if not np.array_equal(fa[k], fb[k], equal_nan=fa[k].dtype.kind == "f")]
+        assert not differ, differ
+    finally:
+        ti.reset()
+
+
 def test_checkpoint_of_another_scenario_is_refused(taichi, tmp_path):
     """Other particle counts, other initial positions or other capacities: refused with the
     reason, nothing changed (spheres only: the check does not depend on the bodies, and it compiles less)."""
