@@ -61,29 +61,49 @@ class BodySteps:
     def forces_func(self, n, dt):
         """Step (c) for fibres: cut bonds of frozen spheres (module docstring), add bond loads
         (`kernels.bond.bond_forces_func`), then local damping when alpha > 0."""
-        s = self.s
         bf = self.bf
         for b in range(bf.count[None]):
-            if bf.broken[b] == 0:
-                i = bf.i[b]
-                j = bf.j[b]
-                if s.alive[i] == 0 or s.alive[j] == 0:
-                    s.alive[i] = 0
-                    s.alive[j] = 0
-                    bf.broken[b] = 2
-        bond.bond_forces_func(bf, s.pos, s.vel, s.omega, s.radius, s.inv_mass, s.force, s.torque,
-                              dt)
-        alpha = self.alpha[None]
-        if alpha > 0.0:
-            g = self.g[None]
+            self.cut_frozen(b)
+        bond.bond_forces_func(bf, self.s.pos, self.s.vel, self.s.omega, self.s.radius,
+                              self.s.inv_mass, self.s.force, self.s.torque, dt)
+        if self.alpha[None] > 0.0:
             for i in range(n):
-                if s.chain[i] >= 0 and s.alive[i] and s.inv_mass[i] > 0.0:
-                    mg = g / s.inv_mass[i]
-                    f = s.force[i] + mg
-                    f -= alpha * ti.abs(f) * ti.math.sign(s.vel[i])
-                    s.force[i] = f - mg
-                    t = s.torque[i]
-                    s.torque[i] = t - alpha * ti.abs(t) * ti.math.sign(s.omega[i])
+                self.damp_one(i)
+
+    @ti.func
+    def cut_frozen(self, b):
+        """Bond b cut (broken = 2) if one of its spheres is frozen, and the other frozen too.
+        Called for b = 0, 1, ... in turn, a frozen sphere cuts a whole fibre in one pass."""
+        s = self.s
+        bf = self.bf
+        if bf.broken[b] == 0:
+            i = bf.i[b]
+            j = bf.j[b]
+            if s.alive[i] == 0 or s.alive[j] == 0:
+                s.alive[i] = 0
+                s.alive[j] = 0
+                bf.broken[b] = 2
+
+    @ti.func
+    def bond_one(self, b, phase, dt):
+        """Bond b's loads on its two spheres if it is intact and of colour ``phase`` (0 or 1:
+        no two bonds of one colour share a sphere, `kernels.bond.bond_forces_func`)."""
+        s = self.s
+        bond.bond_of_phase(self.bf, b, phase, s.pos, s.vel, s.omega, s.radius, s.inv_mass,
+                           s.force, s.torque, dt)
+
+    @ti.func
+    def damp_one(self, i):
+        """Cundall's local damping of fibre sphere i's load (module docstring)."""
+        s = self.s
+        if s.chain[i] >= 0 and s.alive[i] and s.inv_mass[i] > 0.0:
+            alpha = self.alpha[None]
+            mg = self.g[None] / s.inv_mass[i]
+            f = s.force[i] + mg
+            f -= alpha * ti.abs(f) * ti.math.sign(s.vel[i])
+            s.force[i] = f - mg
+            t = s.torque[i]
+            s.torque[i] = t - alpha * ti.abs(t) * ti.math.sign(s.omega[i])
 
     @ti.func
     def integrate_func(self, dt):

@@ -270,11 +270,18 @@ def bond_forces_func(bf: ti.template(), pos: ti.template(), vel: ti.template(), 
                      torque: ti.template(), dt: ti.f64):
     """Add all intact bonds' loads to ``force``/``torque`` (ti.func: call inside a kernel)."""
     for b in range(bf.count[None]):
-        if bf.phase[b] == 0 and bf.broken[b] == 0:
-            _one_bond(bf, b, pos, vel, omega, radius, inv_mass, force, torque, dt)
+        bond_of_phase(bf, b, 0, pos, vel, omega, radius, inv_mass, force, torque, dt)
     for b in range(bf.count[None]):
-        if bf.phase[b] == 1 and bf.broken[b] == 0:
-            _one_bond(bf, b, pos, vel, omega, radius, inv_mass, force, torque, dt)
+        bond_of_phase(bf, b, 1, pos, vel, omega, radius, inv_mass, force, torque, dt)
+
+
+@ti.func
+def bond_of_phase(bf: ti.template(), b, phase, pos: ti.template(), vel: ti.template(),
+                  omega: ti.template(), radius: ti.template(), inv_mass: ti.template(),
+                  force: ti.template(), torque: ti.template(), dt: ti.f64):
+    """Bond b's loads (`bond_forces_func`) if it is intact and of colour ``phase``."""
+    if bf.phase[b] == phase and bf.broken[b] == 0:
+        _one_bond(bf, b, pos, vel, omega, radius, inv_mass, force, torque, dt)
 
 
 @ti.kernel

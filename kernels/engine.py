@@ -48,8 +48,8 @@ as before.
 
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
 device once per chunk) and works only at list builds. On one CPU thread all steps between two
-builds run in one launch (`_steps`, a serial loop). On several CPU threads, without fibres,
-one launch runs all the steps of the chunk: one task per thread for the whole launch, each
+builds run in one launch (`_steps`, a serial loop). On several CPU threads one launch runs
+all the steps of the chunk, up to a step that breaks a bond: one task per thread for the whole launch, each
 thread with the same share of each step's pairs, spheres and clumps, a barrier after each
 phase, and the team does the list builds too, all but those that re-sort the arrays
 (`_steps_team`, `_team_rebuild`): a sleeping pool thread takes up to a millisecond to wake,
@@ -116,10 +116,10 @@ class Engine:
         not periodic. ValueError when W holds fewer than 3 neighbour cells (2 R_max + skin).
     batched : bool or None
         Run many steps in one kernel launch (`advance`): on one CPU thread those between two
-        list builds; on the team of all CPU threads, when no sphere is in a fibre, a whole
-        pose chunk with its list builds (`_steps_team`). True forces it, on one thread, for
-        fibres on several threads. None = on the CPU wherever one of the two applies: it
-        saves the per-step launch and the thread pool's wake-ups.
+        list builds or a bond break; on the team of all CPU threads a whole pose chunk with
+        its list builds, up to a bond break (`_steps_team`). None = on the CPU (it saves the
+        per-step launch and the thread pool's wake-ups); False = one launch of parallel
+        loops per step.
     small_radius : float
         Spheres up to this radius [m] also get a fine neighbour grid (`kernels.neighbour`,
         `kernels.neighbour.two_level_split`); 0 = one grid.
@@ -748,13 +748,16 @@ class Engine:
                     disp_limit: ti.f64, lever: ti.f64, builds_allowed: ti.i32,
                     nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
                     old_hist: ti.template(), buf: ti.template(), half: ti.template(),
-                    cohesion: ti.template(), clumps: ti.template(),
+                    cohesion: ti.template(), bonds: ti.template(), clumps: ti.template(),
                     periodic: ti.template()) -> ti.i32:
-        """`_steps` on the team of ``team`` CPU threads, for runs without fibres: one task per
-        thread for the whole launch. Each thread takes its share (`_team_share`) of each step's
-        phases (the pair sweep, the spheres, with clumps then the clumps), with a barrier
-        after each: a phase reads what the one before wrote. Each pair, sphere and clump is
-        computed by one thread, in the order of `_step`: the same results, bit for bit.
+        """`_steps` on the team of ``team`` CPU threads: one task per thread for the whole
+        launch. Each thread takes its share (`_team_share`) of each step's phases (the pair
+        sweep, the spheres; with fibres the bonds of each colour, then the spheres'
+        integration; with clumps the clumps), with a barrier after each: a phase reads what
+        the one before wrote. Each pair, sphere, bond and clump is computed by one thread, in
+        the order of `_step`: the same results, bit for bit. Bonds of frozen spheres are cut
+        by one thread, in bond order (`kernels.bodies.BodySteps.cut_frozen`). The launch ends
+        after a step that broke a bond (the host splits the fibre).
 
         Before a step that needs a list build (the host's test in `advance`: the Verlet limit
         ``disp_limit`` [m], or the deck half a skin from its pose at the last build, ``lever``
@@ -767,6 +770,9 @@ class Engine:
         self.team_sync[ARRIVED, 0] = 0
         self.team_sync[FAILED, 0] = 0
         self.team_builds[None] = 0
+        broken = 0
+        if ti.static(bonds):
+            broken = self.body_steps.bf.n_broken[None]
         ti.loop_config(block_dim=1)
         for member in range(ti.static(self.team)):
             done = 0
@@ -790,9 +796,12 @@ class Engine:
                     break
                 c0, c1 = self._team_share(member, n)
                 for i in range(c0, c1):
-                    self._sphere_sum(i, dt, buf, True)
+                    self._sphere_sum(i, dt, buf, ti.static(not bonds))
                 if self._team_barrier():
                     break
+                if ti.static(bonds):
+                    if self._team_bonds(member, n, dt):
+                        break
                 if ti.static(clumps):
                     c0, c1 = self._team_share(member, self.body_steps.cf.count[None])
                     for b in range(c0, c1):
@@ -801,12 +810,49 @@ class Engine:
                     if self._team_barrier():
                         break
                 done = k + 1
+                if ti.static(bonds):
+                    if self.body_steps.bf.n_broken[None] != broken:
+                        break   # the host splits the fibre (a step hook) before the next step
             if member == 0:
                 self.team_done[None] = done
                 self.team_builds[None] = builds
         if self.team_sync[FAILED, 0]:
             self.team_done[None] = -1
         return self.team_done[None]
+
+    @ti.func
+    def _team_bonds(self, member, n, dt):
+        """Step (c) and the spheres' integration with fibres, by the team (`_steps_team`): the
+        bonds of frozen spheres cut by member 0, each colour of bonds shared out, then each
+        sphere's local damping and integration. Returns the failure flag of the barriers."""
+        bs = self.body_steps
+        stop = 0
+        for _ in range(1):   # a block to break out of
+            if member == 0:
+                for b in range(bs.bf.count[None]):
+                    bs.cut_frozen(b)
+            stop = self._team_barrier()
+            if stop:
+                break
+            c0, c1 = self._team_share(member, bs.bf.count[None])
+            for b in range(c0, c1):
+                bs.bond_one(b, 0, dt)
+            stop = self._team_barrier()
+            if stop:
+                break
+            for b in range(c0, c1):
+                bs.bond_one(b, 1, dt)
+            stop = self._team_barrier()
+            if stop:
+                break
+            damped = bs.alpha[None] > 0.0
+            c0, c1 = self._team_share(member, n)
+            for i in range(c0, c1):
+                if damped:
+                    bs.damp_one(i)
+                self._integrate_sphere(i, dt)
+            stop = self._team_barrier()
+        return stop
 
     @ti.func
     def _travel(self, row, lever):
@@ -1152,11 +1198,8 @@ class Engine:
         bodies = self.body_steps
         bonds = bodies is not None and bodies.bf is not None
         clumps = bodies is not None and bodies.cf is not None
-        # several threads share a launch (the team) only without fibres, whose kernels have
-        # parallel loops of their own; with them, one thread runs the batch
-        teamed = self.team > 1 and not bonds
-        by_default = self.on_cpu and (self.team == 1 or teamed)
-        batched = fused and (by_default if self.batched is None else self.batched)
+        teamed = self.team > 1   # several threads share each launch
+        batched = fused and (self.on_cpu if self.batched is None else self.batched)
         # compile-time switches: runs without a cohesive pair use the Hertz-Mindlin kernel alone
         # (unchanged code, compile time and speed); gamma values themselves are runtime data
         flags = (self.cohesion_reach > 0.0, fused and bonds, fused and clumps, self.periodic)
@@ -1183,7 +1226,7 @@ class Engine:
                 done = self._steps_team(n, dt, row, len(block) - row, disp_limit,
                                         self.deck_lever, self._builds_before_resort(),
                                         nb.nbr, nb.hist, nb.old_nbr, nb.old_hist, nb.buf,
-                                        nb.half, flags[0], flags[2], flags[3])
+                                        nb.half, *flags)
                 if done < 0:
                     raise RuntimeError(
                         f"the {self.team} CPU threads of a step did not all run at once (a "

@@ -532,6 +532,42 @@ def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
         assert not differ, differ
 
 
+def test_team_of_threads_runs_fibres_with_the_bits_of_one_launch_per_step():
+    """Fibres (one that breaks), clumps and free spheres on a vibrating deck, fed and removed,
+    with local damping, on two threads: the team's fibre phases (bonds of frozen spheres cut by one thread, each
+    colour of bonds shared out, then damping and integration) give the bits of one launch per
+    step on two threads and of one thread's batches. Each team launch ends at a step that
+    broke a bond, as one thread's batches do."""
+    import dataclasses
+
+    import taichi as ti
+    import test_checkpoint as TC
+    from kernels import init_taichi
+    from pipeline import checkpoint as CK
+
+    sc = TC.scenario()
+    sc = dataclasses.replace(sc, dem=dataclasses.replace(sc.dem, local_damping=0.1))
+    runs = []
+    for threads, batched in ((2, None), (2, False), (1, None)):
+        init_taichi(threads=threads)
+        try:
+            sim = Simulation(sc, **TC.CAPS)
+            sim.engine.batched = batched
+            TC._script(sim, lambda s: s)
+            runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
+                         int(sim.bodies.bf.n_broken[None]), sim.engine.steps))
+        finally:
+            ti.reset()
+    (team, launches, size, broken, steps), (per_step, launches_b, _, broken_b, _), \
+        (one, launches_c, _, broken_c, _) = runs
+    assert size == 2 and broken == broken_b == broken_c > 0
+    assert launches <= launches_c < steps / 5 and launches_b == steps
+    for other in (per_step, one):
+        differ = [k for k in team if not np.array_equal(team[k], other[k],
+                                                       equal_nan=team[k].dtype.kind == "f")]
+        assert not differ, differ
+
+
 def _periodic_cohesive_run(threads, batched):
     """The periodic slab of tests/test_periodic.py with a cohesive (JKR) pair table: 300 steps
     in one `advance` call, by particle id."""

@@ -13,16 +13,17 @@ import pandas as pd
 import pytest
 
 
-def _setup(tmp_path, shaped=False):
+def _setup(tmp_path, shaped=False, duration=0.08):
     import yaml
 
     from pipeline import study as S
     from pipeline.config import load_yaml
     from tiny_study import shaped_config, write_tiny
 
-    path = write_tiny(tmp_path, duration=0.08, checkpoint_interval=0.02)
+    path = write_tiny(tmp_path, duration=duration, checkpoint_interval=0.02)
     if shaped:   # root clumps, bonded fibres, feed batches every 0.02 s (one due at the stop)
-        path.write_text(yaml.safe_dump(shaped_config(duration=0.08, checkpoint_interval=0.02), sort_keys=False))
+        path.write_text(yaml.safe_dump(shaped_config(duration=duration, checkpoint_interval=0.02),
+                                       sort_keys=False))
     cfg = load_yaml(path)
     spec = S.parse_stage2(cfg, tmp_path)
     m = S.run_motion(S.run_stage1(cfg).motion, "coupled", spec.centre_of_mass)
@@ -115,10 +116,12 @@ def test_checkpoint_of_another_job_is_ignored(tmp_path):
 
 
 def test_sigterm_writes_checkpoint(tmp_path):
-    """A real SIGTERM during a run: the process checkpoints, leaves the STOP marker and exits."""
+    """A real SIGTERM during a run: the process checkpoints, leaves the STOP marker and exits.
+    The run is long (2 s of simulated time, tens of seconds of work), so that the signal, sent
+    a second after the first frame, finds it still stepping."""
     import json
 
-    path, motion = _setup(tmp_path)
+    path, motion = _setup(tmp_path, duration=2.0)
     (tmp_path / "motion.json").write_text(json.dumps(motion))
     code = ("import json, sys; from pipeline import study as S; "
             f"S.run_dem(r'{tmp_path / 'runs' / 'r'}', r'{path}', 'coupled', 3, "
