@@ -47,16 +47,16 @@ Like cohesion it is a compile-time switch: without a period the kernels are comp
 as before.
 
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
-device once per chunk) and works only at list builds. On one CPU thread all steps between two
-builds run in one launch (`_steps`, a serial loop). On several CPU threads one launch runs
-all the steps of the chunk, up to a step that breaks a bond: one task per thread for the whole launch, each
-thread with the same share of each step's pairs, spheres and clumps, a barrier after each
-phase, and the team does the list builds too, all but those that re-sort the arrays
-(`_steps_team`, `_team_rebuild`): a sleeping pool thread takes up to a millisecond to wake,
-so each launch or parallel loop of a build would cost that much. Otherwise each
-step is one launch of parallel loops (`_step`). All run the same functions in the same order,
-each pair, sphere and clump on one thread; with Taichi's fast math off (`kernels.init_taichi`)
-they give the same bits.
+device once per chunk). On one CPU thread all steps between two list builds run in one
+launch (`_steps`, a serial loop), the host building the lists. On several CPU threads one launch runs all the steps of the chunk, up to
+a step that breaks a bond (`_steps_team`): one task per thread of a team
+(`kernels.team.Team`), each with the same share of each step's pairs, spheres, bonds and
+clumps, a barrier after each phase; the team does the list builds too, all but those that
+re-sort the arrays (`_team_rebuild`): a sleeping pool thread takes up to a millisecond to
+wake, so each launch or parallel loop of a build would cost that much. Otherwise (a GPU,
+timing mode, hooks, ``batched=False``) each step is one launch of parallel loops (`_step`).
+All run the same functions in the same order, each pair, sphere, bond and clump on one
+thread; with Taichi's fast math off (`kernels.init_taichi`) they give the same bits.
 
 The deck moves rigidly: the host passes its pose (rotation matrix Rd, translation u about the
 centre c) and rates (u', w) for each step; a point fixed to the deck at rest position X is at
@@ -78,12 +78,10 @@ from kernels.contact import (hertz_mindlin, jkr_hertz_mindlin, jkr_reach, rollin
 from kernels.deck import MAX_PLATES, N_WALL_SLOTS, SLOTS_PER_PLATE, DeckGeometry, plate_contacts
 from kernels.neighbour import Neighbours, _pow2, _serial_scan, min_image
 from kernels.state import SPHERE_FIELDS, State
+from kernels.team import Team
 
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
-TEAM_SPIN_LIMIT = 1 << 26   # a barrier's spins before the team gives up: several seconds
-TEAM_PAUSE = 16   # local operations between two looks of a spinning thread at the barrier
-ARRIVED, GENERATION, FAILED = 1, 2, 3   # rows of Engine.team_sync
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -115,11 +113,11 @@ class Engine:
         Periodic width W [m]: x is periodic over [-W/2, W/2) (module docstring); None or 0 =
         not periodic. ValueError when W holds fewer than 3 neighbour cells (2 R_max + skin).
     batched : bool or None
-        Run many steps in one kernel launch (`advance`): on one CPU thread those between two
-        list builds or a bond break; on the team of all CPU threads a whole pose chunk with
-        its list builds, up to a bond break (`_steps_team`). None = on the CPU (it saves the
-        per-step launch and the thread pool's wake-ups); False = one launch of parallel
-        loops per step.
+        On the CPU, run many steps in one kernel launch: on one thread those between two list
+        builds or a bond break (`_steps`); on the team of all threads a whole
+        pose chunk with its list builds, up to a bond break (`_steps_team`). It saves the
+        per-step launch and the thread pool's wake-ups. None or True: so; False: one launch
+        of parallel loops per step (as on a GPU, always).
     small_radius : float
         Spheres up to this radius [m] also get a fine neighbour grid (`kernels.neighbour`,
         `kernels.neighbour.two_level_split`); 0 = one grid.
@@ -185,12 +183,7 @@ class Engine:
         self.team = 1
         if self.on_cpu and not cfg.make_cpu_multithreading_loop:
             self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
-        # the team's barrier: rows ARRIVED, GENERATION and FAILED, each counter in a 64-byte
-        # row of its own, away from the fields every sphere reads (a spinning thread would
-        # otherwise evict them from the other threads' caches)
-        self.team_sync = ti.field(ti.i32, shape=(FAILED + 2, 16))
-        self.team_spin_limit = ti.field(ti.i32, shape=())
-        self.team_spin_limit[None] = TEAM_SPIN_LIMIT
+        self._teams = {}   # kernels.team.Team per size, made at its first launch
         self.team_done = ti.field(ti.i32, shape=())
         self.team_builds = ti.field(ti.i32, shape=())   # list builds of the last team launch
         self.grav = ti.Vector.field(3, ti.f64, shape=())
@@ -719,39 +712,16 @@ class Engine:
                     break   # the host splits the fibre (a step hook) before the next step
         return done
 
-    @ti.func
-    def _team_barrier(self):
-        """Each thread of the team waits here until all have arrived: an arrival counter and a
-        generation, only ever touched by atomics (which order the memory accesses around
-        them). The last to arrive resets the counter and opens the next generation. A thread
-        that has spun ``team_spin_limit`` times in vain sets the failure flag: the team is not
-        running at once (`_steps_team`). Returns the flag."""
-        sync = ti.static(self.team_sync)
-        gen = ti.atomic_or(sync[GENERATION, 0], 0)
-        if ti.atomic_add(sync[ARRIVED, 0], 1) == ti.static(self.team - 1):
-            ti.atomic_sub(sync[ARRIVED, 0], ti.static(self.team))
-            ti.atomic_add(sync[GENERATION, 0], 1)
-        else:
-            spins = 0
-            limit = self.team_spin_limit[None]
-            idle = 1.0
-            while ti.atomic_or(sync[GENERATION, 0], 0) == gen and spins < limit:
-                spins += 1
-                for _ in range(TEAM_PAUSE):  # local work between two looks at the shared row
-                    idle = 0.5 * idle + 1.0
-            if spins >= limit or idle < 0.0:   # (idle is never < 0: it keeps the pause)
-                ti.atomic_or(sync[FAILED, 0], 1)
-        return ti.atomic_or(sync[FAILED, 0], 0)
-
     @ti.kernel
     def _steps_team(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32,
                     disp_limit: ti.f64, lever: ti.f64, builds_allowed: ti.i32,
                     nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
                     old_hist: ti.template(), buf: ti.template(), half: ti.template(),
                     cohesion: ti.template(), bonds: ti.template(), clumps: ti.template(),
-                    periodic: ti.template()) -> ti.i32:
-        """`_steps` on the team of ``team`` CPU threads: one task per thread for the whole
-        launch. Each thread takes its share (`_team_share`) of each step's phases (the pair
+                    periodic: ti.template(), team: ti.template()) -> ti.i32:
+        """Up to ``count`` steps in one launch, poses from rows row0, row0 + 1, ..., on the
+        CPU threads of ``team`` (`kernels.team.Team`): one task per thread for the whole
+        launch. Each thread takes its share (`Team.share`) of each step's phases (the pair
         sweep, the spheres; with fibres the bonds of each colour, then the spheres'
         integration; with clumps the clumps), with a barrier after each: a phase reads what
         the one before wrote. Each pair, sphere, bond and clump is computed by one thread, in
@@ -767,14 +737,13 @@ class Engine:
         grows it and finishes the build). Returns the steps done, or -1 when the team did
         not meet at a barrier (its threads were not all running: the state is then half a
         step on); ``team_builds`` holds the builds done."""
-        self.team_sync[ARRIVED, 0] = 0
-        self.team_sync[FAILED, 0] = 0
+        team.start()
         self.team_builds[None] = 0
         broken = 0
         if ti.static(bonds):
             broken = self.body_steps.bf.n_broken[None]
         ti.loop_config(block_dim=1)
-        for member in range(ti.static(self.team)):
+        for member in range(ti.static(team.size)):
             done = 0
             builds = 0
             for k in range(count):
@@ -783,31 +752,31 @@ class Engine:
                         or self._travel(row0 + k, lever) >= 0.5 * self.nb.skin_f[None]):
                     if builds == builds_allowed:
                         break
-                    if self._team_rebuild(member, row0 + k, n, nbr, hist, old_nbr, old_hist,
-                                          buf, half, clumps, periodic):
+                    if self._team_rebuild(team, member, row0 + k, n, nbr, hist, old_nbr,
+                                          old_hist, buf, half, clumps, periodic):
                         break
                     builds += 1
                 if member == 0:
                     self._pose_row(row0 + k)   # read only after the barrier below
-                c0, c1 = self._team_share(member, self.nb.n_half[None])
+                c0, c1 = team.share(member, self.nb.n_half[None])
                 for c in range(c0, c1):
                     self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
-                if self._team_barrier():
+                if team.barrier():
                     break
-                c0, c1 = self._team_share(member, n)
+                c0, c1 = team.share(member, n)
                 for i in range(c0, c1):
                     self._sphere_sum(i, dt, buf, ti.static(not bonds))
-                if self._team_barrier():
+                if team.barrier():
                     break
                 if ti.static(bonds):
-                    if self._team_bonds(member, n, dt):
+                    if self._team_bonds(team, member, n, dt):
                         break
                 if ti.static(clumps):
-                    c0, c1 = self._team_share(member, self.body_steps.cf.count[None])
+                    c0, c1 = team.share(member, self.body_steps.cf.count[None])
                     for b in range(c0, c1):
                         self.body_steps.integrate_one(b, dt)
                         self._track_clump(b)
-                    if self._team_barrier():
+                    if team.barrier():
                         break
                 done = k + 1
                 if ti.static(bonds):
@@ -816,12 +785,12 @@ class Engine:
             if member == 0:
                 self.team_done[None] = done
                 self.team_builds[None] = builds
-        if self.team_sync[FAILED, 0]:
+        if team.failed():
             self.team_done[None] = -1
         return self.team_done[None]
 
     @ti.func
-    def _team_bonds(self, member, n, dt):
+    def _team_bonds(self, team: ti.template(), member, n, dt):
         """Step (c) and the spheres' integration with fibres, by the team (`_steps_team`): the
         bonds of frozen spheres cut by member 0, each colour of bonds shared out, then each
         sphere's local damping and integration. Returns the failure flag of the barriers."""
@@ -831,27 +800,27 @@ class Engine:
             if member == 0:
                 for b in range(bs.bf.count[None]):
                     bs.cut_frozen(b)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
-            c0, c1 = self._team_share(member, bs.bf.count[None])
+            c0, c1 = team.share(member, bs.bf.count[None])
             for b in range(c0, c1):
                 bs.bond_one(b, 0, dt)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             for b in range(c0, c1):
                 bs.bond_one(b, 1, dt)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             damped = bs.alpha[None] > 0.0
-            c0, c1 = self._team_share(member, n)
+            c0, c1 = team.share(member, n)
             for i in range(c0, c1):
                 if damped:
                     bs.damp_one(i)
                 self._integrate_sphere(i, dt)
-            stop = self._team_barrier()
+            stop = team.barrier()
         return stop
 
     @ti.func
@@ -867,12 +836,13 @@ class Engine:
         return ti.sqrt(du) + ti.sqrt(dth) * lever
 
     @ti.func
-    def _team_rebuild(self, member, row, n, nbr: ti.template(), hist: ti.template(),
+    def _team_rebuild(self, team: ti.template(), member, row, n, nbr: ti.template(),
+                      hist: ti.template(),
                       old_nbr: ti.template(), old_hist: ti.template(), buf: ti.template(),
                       half: ti.template(), clumps: ti.template(), periodic: ti.template()):
         """`rebuild` without a re-sort, then `_deck_candidates` for pose row ``row``, by the
         team: the same functions on the same items, so the same list and candidates. The
-        parallel phases split their items among the team (`_team_share`), member 0 runs
+        parallel phases split their items among the team (`Team.share`), member 0 runs
         the serial ones (prefix sums, the counting sort's fill), a barrier after each phase.
         Returns 1 when the team must stop: a barrier failed, or the list does not fit its
         storage (``nb.overflow``; the old list is saved and the grids are filled)."""
@@ -881,36 +851,36 @@ class Engine:
         for _ in range(1):   # a block to break out of
             if ti.static(periodic):
                 W = nb.period_f[None]
-                c0, c1 = self._team_share(member, n)
+                c0, c1 = team.share(member, n)
                 for i in range(c0, c1):
                     self._wrap_one(i, -0.5 * W, W)
                 if ti.static(clumps):
                     cf = self.body_steps.cf
-                    c0, c1 = self._team_share(member, cf.count[None])
+                    c0, c1 = team.share(member, cf.count[None])
                     for b in range(c0, c1):
                         clump_kernels.wrap_clump(cf, self.state.pos, b, -0.5 * W, W)
-                stop = self._team_barrier()
+                stop = team.barrier()
                 if stop:
                     break
             # save the list (`Neighbours.save_old`) and empty the buckets
-            c0, c1 = self._team_share(member, n + 1)
+            c0, c1 = team.share(member, n + 1)
             for i in range(c0, c1):
                 nb.old_off[i] = nb.off[i]
-            c0, c1 = self._team_share(member, nb.total[None])
+            c0, c1 = team.share(member, nb.total[None])
             for k in range(c0, c1):
                 nb.save_old_entry(k, nbr, hist, old_nbr, old_hist)
             for grid in ti.static(nb.grids()):
-                c0, c1 = self._team_share(member, ti.static(grid.n_used + 1))
+                c0, c1 = team.share(member, ti.static(grid.n_used + 1))
                 for b in range(c0, c1):
                     grid.count[b] = 0
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             for grid in ti.static(nb.grids()):   # `Neighbours.bin`
-                c0, c1 = self._team_share(member, n)
+                c0, c1 = team.share(member, n)
                 for i in range(c0, c1):
                     grid.bin_one(i, ti.static(grid.n_used), nb.small_radius_f[None], periodic)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             if member == 0:
@@ -918,30 +888,30 @@ class Engine:
                     _serial_scan(grid.count, grid.start, ti.static(grid.n_used + 1))
                     for i in range(n):
                         grid.place_one(i)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
-            c0, c1 = self._team_share(member, n)   # `Neighbours.build_lists`
+            c0, c1 = team.share(member, n)   # `Neighbours.build_lists`
             for i in range(c0, c1):
                 nb.count_one(i, nbr, hist, old_nbr, old_hist, periodic, ti.static(nb.two_level),
                              True)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             if member == 0:
                 nb.count_total(n, ti.static(nbr.shape[0]))
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop or nb.overflow[None]:
                 stop = 1
                 break
             for i in range(c0, c1):
                 nb.fill_one(i, nbr, hist, old_nbr, old_hist, periodic, ti.static(nb.two_level))
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             for i in range(c0, c1):
                 nb.mirror_one(i, nbr, buf)
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             if member == 0:
@@ -950,24 +920,14 @@ class Engine:
                 self._pose_row(row)
                 self.deck_ref[None] = ti.Vector([self.pose_table[row, c]
                                                  for c in ti.static(range(6))])
-            stop = self._team_barrier()
+            stop = team.barrier()
             if stop:
                 break
             for i in range(c0, c1):
                 nb.half_one(i, nbr, hist, buf, half)
                 self._deck_candidates_of(i, nb.skin_f[None])
-            stop = self._team_barrier()
+            stop = team.barrier()
         return stop
-
-    @ti.func
-    def _team_share(self, member, total):
-        """Team member ``member``'s share [c0, c1) of ``total`` items: the same contiguous run
-        at every step, so each thread keeps working on the spheres (spatially sorted) whose
-        data its core's caches hold."""
-        team = ti.static(self.team)
-        c0 = ti.cast(ti.cast(member, ti.i64) * total // team, ti.i32)
-        c1 = ti.cast(ti.cast(member + 1, ti.i64) * total // team, ti.i32)
-        return c0, c1
 
     @ti.func
     def _track_clump(self, b):
@@ -1134,6 +1094,13 @@ class Engine:
             ok, total = nb.build_lists(resorted=resort)
         self._need_build = False
 
+    def _team_of(self, size):
+        """The `kernels.team.Team` of ``size`` threads (made once: its fields are the
+        kernels' template arguments)."""
+        if size not in self._teams:
+            self._teams[size] = Team(size)
+        return self._teams[size]
+
     def _resort_due(self):
         """True when the next list build re-sorts the arrays (every ``resort_every`` builds;
         with clumps or fibres only if permute hooks make their kernels follow)."""
@@ -1198,8 +1165,7 @@ class Engine:
         bodies = self.body_steps
         bonds = bodies is not None and bodies.bf is not None
         clumps = bodies is not None and bodies.cf is not None
-        teamed = self.team > 1   # several threads share each launch
-        batched = fused and (self.on_cpu if self.batched is None else self.batched)
+        batched = fused and self.on_cpu and self.batched is not False
         # compile-time switches: runs without a cohesive pair use the Hertz-Mindlin kernel alone
         # (unchanged code, compile time and speed); gamma values themselves are runtime data
         flags = (self.cohesion_reach > 0.0, fused and bonds, fused and clumps, self.periodic)
@@ -1217,8 +1183,15 @@ class Engine:
                 self._deck_candidates(n, self.skin, *block[row, 0:6].tolist())
                 travel = self._deck_travel(block)
             self._toc("neighbours", t0)
-            if batched and teamed:   # the team builds the lists itself
+            if batched and self.team == 1:   # up to the first pose that moved the deck half a skin
+                ahead = np.flatnonzero(travel[row:] >= half_skin)
+                count = int(ahead[0]) if len(ahead) else len(block) - row
+                lists = (self.nb.nbr, self.nb.hist, self.nb.buf, self.nb.half)
+                done = self._steps(n, dt, row, count, disp_limit, *lists, *flags)
+                self._disp2 = self.nb.max_disp2[None]
+            elif batched:   # the team builds the lists itself
                 nb = self.nb
+                team = self._team_of(self.team)
                 # from the host's list length and deck pose of the last build (a checkpoint
                 # restores them on the host only)
                 nb.total[None] = nb.n_pairs
@@ -1226,11 +1199,11 @@ class Engine:
                 done = self._steps_team(n, dt, row, len(block) - row, disp_limit,
                                         self.deck_lever, self._builds_before_resort(),
                                         nb.nbr, nb.hist, nb.old_nbr, nb.old_hist, nb.buf,
-                                        nb.half, *flags)
+                                        nb.half, *flags, team)
                 if done < 0:
                     raise RuntimeError(
-                        f"the {self.team} CPU threads of a step did not all run at once (a "
-                        f"barrier waited {self.team_spin_limit[None]} spins); run on fewer "
+                        f"the {team.size} CPU threads of a step did not all run at once (a "
+                        f"barrier waited {team.spin_limit[None]} spins); run on fewer "
                         "threads (--threads) or on a less busy machine")
                 built = self.team_builds[None]
                 if built:
@@ -1242,12 +1215,6 @@ class Engine:
                 # no step done: the first needed a build the team may not do (a re-sort)
                 self._need_build = done == 0
                 self._disp2 = nb.max_disp2[None]
-            elif batched:   # up to the first pose that moved the deck half a skin
-                ahead = np.flatnonzero(travel[row:] >= half_skin)
-                count = int(ahead[0]) if len(ahead) else len(block) - row
-                lists = (self.nb.nbr, self.nb.hist, self.nb.buf, self.nb.half)
-                done = self._steps(n, dt, row, count, disp_limit, *lists, *flags)
-                self._disp2 = self.nb.max_disp2[None]
             if batched:
                 for hook in self.step_hooks:
                     hook(self, t + (row + done - 1) * dt, dt)

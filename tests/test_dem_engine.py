@@ -133,9 +133,9 @@ def test_team_that_cannot_meet_fails_loudly(monkeypatch):
     """A team of more threads than Taichi runs at once would wait at its first barrier for
     ever: after the spin limit the step fails with a clear error instead of hanging."""
     import taichi as ti
-    from kernels import engine, init_taichi
+    from kernels import init_taichi, team
 
-    monkeypatch.setattr(engine, "TEAM_SPIN_LIMIT", 1 << 16)
+    monkeypatch.setattr(team, "TEAM_SPIN_LIMIT", 1 << 16)
     init_taichi(threads=2)
     try:
         sim = Simulation(bed(count=40))
