@@ -494,6 +494,34 @@ def test_one_launch_batches_equal_one_launch_per_step(taichi):
     assert not differ, differ
 
 
+def _three_ways(sc, script, counts):
+    """``script(sim)`` on a Simulation of scenario ``sc`` (test_checkpoint's capacities) on the
+    team of two threads, with one launch per step on two threads, and on one thread: for each,
+    (engine_state, launches, team size, counts(sim))."""
+    import taichi as ti
+    import test_checkpoint as TC
+    from kernels import init_taichi
+    from pipeline import checkpoint as CK
+
+    runs = []
+    for threads, batched in ((2, None), (2, False), (1, None)):
+        init_taichi(threads=threads)
+        try:
+            sim = Simulation(sc, **TC.CAPS)
+            sim.engine.batched = batched
+            script(sim)
+            runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
+                         counts(sim)))
+        finally:
+            ti.reset()
+    return runs
+
+
+def _same_state(a, b):
+    differ = [k for k in a if not np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f")]
+    assert not differ, differ
+
+
 def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
     """Clumps on two threads, fed and removed, on a vibrating deck: the team's third phase (each
     clump integrated by one thread, its members' displacements tracked) and its own list builds
@@ -501,71 +529,45 @@ def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
     threads and of one thread's batches, in fewer launches than the latter."""
     import dataclasses
 
-    import taichi as ti
     import test_checkpoint as TC
-    from kernels import init_taichi
-    from pipeline import checkpoint as CK
+
+    def script(sim):
+        sim.add_feed([0.0005, 0.0022], "db", 2, *TC.BOX, velocity=(0, 0, -0.3), seed=5)
+        sim.advance(150)
+        sim.remove([TC._ids(sim, "db")[0]])
+        sim.advance(150)
 
     sc = TC.scenario(kinds=("db", "rt"))
     sc = dataclasses.replace(sc, dem=dataclasses.replace(sc.dem, resort_every=3))
-    runs = []
-    for threads, batched in ((2, None), (2, False), (1, None)):
-        init_taichi(threads=threads)
-        try:
-            sim = Simulation(sc, **TC.CAPS)
-            sim.engine.batched = batched
-            sim.add_feed([0.0005, 0.0022], "db", 2, *TC.BOX, velocity=(0, 0, -0.3), seed=5)
-            sim.advance(150)
-            sim.remove([TC._ids(sim, "db")[0]])
-            sim.advance(150)
-            runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
-                         sim.bodies.cf.count[None], sim.engine.nb.builds))
-        finally:
-            ti.reset()
-    (team, launches, size, clumps, builds), (per_step, launches_b, _, _, builds_b), \
-        (one, launches_c, _, _, builds_c) = runs
+    (team, launches, size, (clumps, builds)), (per_step, launches_b, _, (_, builds_b)), \
+        (one, launches_c, _, (_, builds_c)) = _three_ways(
+            sc, script, lambda sim: (sim.bodies.cf.count[None], sim.engine.nb.builds))
     assert size == 2 and clumps >= 4 and launches_b == 300 and builds == builds_b == builds_c
     assert launches < launches_c == builds_c < 60
-    for other in (per_step, one):
-        differ = [k for k in team if not np.array_equal(team[k], other[k],
-                                                       equal_nan=team[k].dtype.kind == "f")]
-        assert not differ, differ
+    _same_state(team, per_step)
+    _same_state(team, one)
 
 
 def test_team_of_threads_runs_fibres_with_the_bits_of_one_launch_per_step():
     """Fibres (one that breaks), clumps and free spheres on a vibrating deck, fed and removed,
-    with local damping, on two threads: the team's fibre phases (bonds of frozen spheres cut by one thread, each
-    colour of bonds shared out, then damping and integration) give the bits of one launch per
-    step on two threads and of one thread's batches. Each team launch ends at a step that
-    broke a bond, as one thread's batches do."""
+    with local damping, on two threads: the team's fibre phases (bonds of frozen spheres cut by
+    one thread, each colour of bonds shared out, then damping and integration) give the bits of
+    one launch per step on two threads and of one thread's batches. Each team launch ends at a
+    step that broke a bond, as one thread's batches do."""
     import dataclasses
 
-    import taichi as ti
     import test_checkpoint as TC
-    from kernels import init_taichi
-    from pipeline import checkpoint as CK
 
     sc = TC.scenario()
     sc = dataclasses.replace(sc, dem=dataclasses.replace(sc.dem, local_damping=0.1))
-    runs = []
-    for threads, batched in ((2, None), (2, False), (1, None)):
-        init_taichi(threads=threads)
-        try:
-            sim = Simulation(sc, **TC.CAPS)
-            sim.engine.batched = batched
-            TC._script(sim, lambda s: s)
-            runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
-                         int(sim.bodies.bf.n_broken[None]), sim.engine.steps))
-        finally:
-            ti.reset()
-    (team, launches, size, broken, steps), (per_step, launches_b, _, broken_b, _), \
-        (one, launches_c, _, broken_c, _) = runs
+    (team, launches, size, (broken, steps)), (per_step, launches_b, _, (broken_b, _)), \
+        (one, launches_c, _, (broken_c, _)) = _three_ways(
+            sc, lambda sim: TC._script(sim, lambda s: s),
+            lambda sim: (int(sim.bodies.bf.n_broken[None]), sim.engine.steps))
     assert size == 2 and broken == broken_b == broken_c > 0
     assert launches <= launches_c < steps / 5 and launches_b == steps
-    for other in (per_step, one):
-        differ = [k for k in team if not np.array_equal(team[k], other[k],
-                                                       equal_nan=team[k].dtype.kind == "f")]
-        assert not differ, differ
+    _same_state(team, per_step)
+    _same_state(team, one)
 
 
 def _periodic_cohesive_run(threads, batched):
