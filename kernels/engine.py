@@ -48,15 +48,16 @@ as before.
 
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
 device once per chunk). On one CPU thread all steps between two list builds run in one
-launch (`_steps`, a serial loop), the host building the lists. On several CPU threads one launch runs all the steps of the chunk, up to
-a step that breaks a bond (`_steps_team`): one task per thread of a team
-(`kernels.team.Team`), each with the same share of each step's pairs, spheres, bonds and
-clumps, a barrier after each phase; the team does the list builds too, all but those that
-re-sort the arrays (`_team_rebuild`): a sleeping pool thread takes up to a millisecond to
-wake, so each launch or parallel loop of a build would cost that much. Otherwise (a GPU,
-timing mode, hooks, ``batched=False``) each step is one launch of parallel loops (`_step`).
-All run the same functions in the same order, each pair, sphere, bond and clump on one
-thread; with Taichi's fast math off (`kernels.init_taichi`) they give the same bits.
+launch (`_steps`, a serial loop), the host building the lists. On several CPU threads one
+launch runs all the steps of the chunk, up to a step that breaks a bond (`_steps_team`): one
+task per thread of a team (`kernels.team.Team`; a team of one below ``team_min_spheres``),
+each with the same share of each step's pairs, spheres, bonds and clumps, a barrier after
+each phase; the team does the list builds too, all but those that re-sort the arrays
+(`_team_rebuild`): a sleeping pool thread takes up to a millisecond to wake, so each launch or
+parallel loop of a build would cost that much. Otherwise (a GPU, timing mode, hooks,
+``batched=False``) each step is one launch of parallel loops (`_step`). All run the same
+functions in the same order, each pair, sphere, bond and clump on one thread; with Taichi's
+fast math off (`kernels.init_taichi`) they give the same bits.
 
 The deck moves rigidly: the host passes its pose (rotation matrix Rd, translation u about the
 centre c) and rates (u', w) for each step; a point fixed to the deck at rest position X is at
@@ -82,6 +83,7 @@ from kernels.team import Team
 
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
+TEAM_MIN_SPHERES = 500   # smaller beds on several CPU threads: a team of one (`_team_of`)
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -184,6 +186,9 @@ class Engine:
         if self.on_cpu and not cfg.make_cpu_multithreading_loop:
             self.team = min(int(cfg.cpu_max_num_threads), os.cpu_count() or 1)
         self._teams = {}   # kernels.team.Team per size, made at its first launch
+        # below this many spheres the team is one thread: its phases are then too short to pay
+        # for the traffic of their data between the cores (docs/benchmarks.md)
+        self.team_min_spheres = TEAM_MIN_SPHERES
         self.team_done = ti.field(ti.i32, shape=())
         self.team_builds = ti.field(ti.i32, shape=())   # list builds of the last team launch
         self.grav = ti.Vector.field(3, ti.f64, shape=())
@@ -1191,7 +1196,7 @@ class Engine:
                 self._disp2 = self.nb.max_disp2[None]
             elif batched:   # the team builds the lists itself
                 nb = self.nb
-                team = self._team_of(self.team)
+                team = self._team_of(self.team if n >= self.team_min_spheres else 1)
                 # from the host's list length and deck pose of the last build (a checkpoint
                 # restores them on the host only)
                 nb.total[None] = nb.n_pairs

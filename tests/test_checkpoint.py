@@ -144,12 +144,14 @@ def test_resumed_team_of_threads_equals_the_run_done_in_one_go(tmp_path):
     init_taichi(threads=2)
     try:
         sim_a = Simulation(sc)
+        sim_a.engine.team_min_spheres = 0
         sim_a.advance(1500)
         data = CK.load(CK.save(tmp_path / "ck.npz", CK.engine_state(sim_a)))
         n_pairs = int(data["host"][1])
         assert np.any(data["nb.hist"][:n_pairs] != 0)
         sim_a.advance(900)
         sim_b = Simulation(sc)
+        sim_b.engine.team_min_spheres = 0
         CK.restore_engine(sim_b, data)
         sim_b.advance(900)
         assert sim_a.engine.team == 2 and sim_a.engine.launches < sim_a.engine.nb.builds / 2

@@ -73,7 +73,7 @@ def test_energy_conserved_elastic_frictionless_bed(taichi):
 
 
 def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=0.015, arch="cpu",
-               batched=None):
+               batched=None, team_min_spheres=0):
     import taichi as ti
     from kernels import init_taichi
 
@@ -82,10 +82,11 @@ def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=
         sim = Simulation(bed(count=120, resort_every=resort_every, top=top),
                          pair_capacity=pair_capacity)
         sim.engine.batched = batched
+        sim.engine.team_min_spheres = team_min_spheres   # 0: all threads, even for 120 spheres
         sim.advance(steps)
         out = sim.by_id("pos", "vel", "omega")
         info = (sim.engine.nb.grows, sim.engine.nb.builds, sim.engine.nb.n_pairs,
-                sim.engine.launches, sim.engine.team)
+                sim.engine.launches, tuple(sorted(sim.engine._teams)))   # the teams' sizes
     finally:
         ti.reset()
     return out, info
@@ -107,7 +108,7 @@ def test_team_of_threads_gives_the_bits_of_one_launch_per_step():
     one, _ = _bed_state(threads=1)
     team, (_, builds, _, launches, size) = _bed_state(threads=2)
     per_step, (_, builds_b, _, launches_b, _) = _bed_state(threads=2, batched=False)
-    assert size == 2 and launches == builds < 50 and builds == builds_b and launches_b == 300
+    assert size == (2,) and launches == builds < 50 and builds == builds_b and launches_b == 300
     for x, y, z in zip(one, team, per_step):
         assert np.array_equal(x, y) and np.array_equal(y, z)
 
@@ -122,11 +123,26 @@ def test_team_builds_the_lists_and_the_host_finishes_a_build_that_overflows():
     team, (grows, builds, n_pairs, launches, size) = _bed_state(threads=2, **run)
     one, (grows_a, builds_a, n_pairs_a, launches_a, _) = _bed_state(threads=1, **run)
     per_step, (grows_b, builds_b, *_) = _bed_state(threads=2, batched=False, **run)
-    assert size == 2 and builds == builds_a == builds_b == launches_a > 20
+    assert size == (2,) and builds == builds_a == builds_b == launches_a > 20
     assert n_pairs == n_pairs_a > 128 and grows == grows_a == grows_b >= 1
     assert launches == 1 + grows
     for x, y, z in zip(team, one, per_step):
         assert np.array_equal(x, y) and np.array_equal(x, z)
+
+
+def test_small_bed_on_several_threads_is_a_team_of_one():
+    """Below ``team_min_spheres`` spheres the team on two threads is one thread (its own list
+    builds, no barriers to wait at): the bits of the team of two, in one launch."""
+    from kernels.engine import TEAM_MIN_SPHERES
+
+    run = dict(threads=2, resort_every=0, steps=600)
+    small, (_, builds, _, launches, size) = _bed_state(team_min_spheres=TEAM_MIN_SPHERES, **run)
+    team, (_, builds_t, _, launches_t, size_t) = _bed_state(**run)
+    assert TEAM_MIN_SPHERES > 120 and size == (1,) and size_t == (2,)
+    assert launches == launches_t == 1
+    assert builds == builds_t > 3
+    for x, y in zip(small, team):
+        assert np.array_equal(x, y)
 
 
 def test_team_that_cannot_meet_fails_loudly(monkeypatch):
@@ -140,6 +156,7 @@ def test_team_that_cannot_meet_fails_loudly(monkeypatch):
     try:
         sim = Simulation(bed(count=40))
         sim.engine.team = 3  # three tasks for two threads: the third starts only too late
+        sim.engine.team_min_spheres = 0
         with pytest.raises(RuntimeError, match="did not all run at once"):
             sim.advance(20)
     finally:
@@ -339,6 +356,7 @@ def test_team_builds_two_level_lists_with_the_bits_of_one_thread(period):
         init_taichi(threads=threads)
         try:
             eng = cloud_engine(None, period, speed=2.0)
+            eng.team_min_spheres = 0
             eng.set_pair_table(*(np.full((1, 1), v) for v in (1.0e8, 4.0e7, -0.3, 0.4, 0.01)))
             eng.advance(0.0, 1e-5, np.zeros((600, 12)))
             runs.append(([getattr(eng.state, k).to_numpy() for k in ("pos", "vel", "omega")],
@@ -509,6 +527,7 @@ def _three_ways(sc, script, counts):
         try:
             sim = Simulation(sc, **TC.CAPS)
             sim.engine.batched = batched
+            sim.engine.team_min_spheres = 0
             script(sim)
             runs.append((CK.engine_state(sim), sim.engine.launches, sim.engine.team,
                          counts(sim)))
@@ -582,6 +601,7 @@ def _periodic_cohesive_run(threads, batched):
         rng = np.random.default_rng(2)
         n = 80
         eng = TP._engine(n)
+        eng.team_min_spheres = 0
         eng.set_pair_table(*(np.full((1, 1), v) for v in (1.0e8, 4.0e7, -0.3, 0.4, 0.01, 0.2)))
         eng.batched = batched
         x = rng.uniform([-TP.W / 2, -0.02, -0.006], [TP.W / 2, 0.02, 0.006], (n, 3))
