@@ -83,7 +83,7 @@ from kernels.team import Team
 
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
-TEAM_MIN_SPHERES = 500   # smaller beds on several CPU threads: a team of one (`_team_of`)
+TEAM_MIN_SPHERES = 500   # smaller beds on several CPU threads: a team of one thread
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -842,9 +842,9 @@ class Engine:
 
     @ti.func
     def _team_rebuild(self, team: ti.template(), member, row, n, nbr: ti.template(),
-                      hist: ti.template(),
-                      old_nbr: ti.template(), old_hist: ti.template(), buf: ti.template(),
-                      half: ti.template(), clumps: ti.template(), periodic: ti.template()):
+                      hist: ti.template(), old_nbr: ti.template(), old_hist: ti.template(),
+                      buf: ti.template(), half: ti.template(), clumps: ti.template(),
+                      periodic: ti.template()):
         """`rebuild` without a re-sort, then `_deck_candidates` for pose row ``row``, by the
         team: the same functions on the same items, so the same list and candidates. The
         parallel phases split their items among the team (`Team.share`), member 0 runs
@@ -1107,14 +1107,13 @@ class Engine:
         return self._teams[size]
 
     def _resort_due(self):
-        """True when the next list build re-sorts the arrays (every ``resort_every`` builds;
-        with clumps or fibres only if permute hooks make their kernels follow)."""
-        follows = self.permute_hooks or not (self.has_bodies or self.has_chains)
-        return bool(self.resort_every > 0 and follows
-                    and self.nb.builds % self.resort_every == 0)
+        """True when the next list build re-sorts the arrays."""
+        return self._builds_before_resort() == 0
 
     def _builds_before_resort(self):
-        """List builds before the next one that re-sorts (all of them: 2^30)."""
+        """List builds before the next one that re-sorts the arrays (every ``resort_every``
+        builds; with clumps or fibres only if permute hooks make their kernels follow; never:
+        2^30)."""
         follows = self.permute_hooks or not (self.has_bodies or self.has_chains)
         if self.resort_every > 0 and follows:
             return -self.nb.builds % self.resort_every
