@@ -258,10 +258,10 @@ def _one_bond(bf: ti.template(), b, pos: ti.template(), vel: ti.template(), omeg
                 md = -2.0 * zeta * (ti.sqrt(bf.kt[b] / ii) * wn + ti.sqrt(bf.kb[b] / ii) * ws)
         f = -tension * n + fs + fd
         m = mt + mb + md
-        force[j] += f
-        force[i] -= f
-        torque[j] += m + _arm_j(bf, pos, xc, i, j, d).cross(f)
-        torque[i] += -m - (xc - pos[i]).cross(f)
+        force[j] = force[j] + f
+        force[i] = force[i] - f
+        torque[j] = torque[j] + (m + _arm_j(bf, pos, xc, i, j, d).cross(f))
+        torque[i] = torque[i] + (-m - (xc - pos[i]).cross(f))
 
 
 @ti.func

@@ -227,10 +227,10 @@ def clump_step_one(cf: ti.template(), b, pos: ti.template(), vel: ti.template(),
     """Clump b's part of `clump_step`."""
     _gather(cf, b, pos, force, torque, gravity)
     # translation, semi-implicit Euler like the free spheres
-    cf.V[b] += cf.F[b] / cf.mass[b] * dt
-    cf.X[b] += cf.V[b] * dt
+    cf.V[b] = cf.V[b] + cf.F[b] / cf.mass[b] * dt
+    cf.X[b] = cf.X[b] + cf.V[b] * dt
     # rotation: world angular momentum, then an exact rotation of the orientation
-    cf.L[b] += cf.T[b] * dt
+    cf.L[b] = cf.L[b] + cf.T[b] * dt
     q0 = cf.q[b]
     w = world_omega(q0, cf.inertia[b], cf.L[b])
     if ti.static(order == 2):
@@ -261,7 +261,7 @@ def wrap_clump(cf: ti.template(), pos: ti.template(), b, x0, W):
         cf.X[b][0] = x + shift
         for k in range(cf.tpl_count[cf.template[b]]):
             i = cf.sphere_of[cf.first[b] + k]
-            pos[i][0] += shift
+            pos[i][0] = pos[i][0] + shift
 
 
 @ti.kernel

@@ -652,11 +652,11 @@ class Engine:
             x = s.pos[i] + v * dt
             s.vel[i] = v
             s.pos[i] = x
-            s.omega[i] += s.torque[i] * s.inv_inertia[i] * dt
+            s.omega[i] = s.omega[i] + s.torque[i] * s.inv_inertia[i] * dt
             self._record_displacement(x - self.nb.x_ref[i])
             if x.z < self.kill_z_f[None]:
                 s.alive[i] = 0
-                self.frozen[None] += 1
+                ti.atomic_add(self.frozen[None], 1)
 
     @ti.func
     def _integrate_loop(self, n, dt):

@@ -304,7 +304,7 @@ class CellGrid:
         (serially) after the prefix sum, it lists each bucket's spheres in index order."""
         b = self.bucket[i]
         self.spheres[self.start[b + 1] - self.count[b]] = i
-        self.count[b] -= 1
+        self.count[b] = self.count[b] - 1
 
 
 def two_level_split(radii, skin, max_radius):
