@@ -47,11 +47,9 @@ Like cohesion it is a compile-time switch: without a period the kernels are comp
 as before.
 
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
-device once per chunk). On one CPU thread all steps between two list builds run in one
-launch (`_steps`, a serial loop), the host building the lists. On several CPU threads one
-launch runs all the steps of the chunk, up to a step that breaks a bond (`_steps_team`): one
-task per thread of a team (`kernels.team.Team`; a team of one below ``team_min_spheres``),
-each with the same share of each step's pairs, spheres, bonds and clumps, a barrier after
+device once per chunk). On the CPU one launch runs all the steps of the chunk, up to a step
+that breaks a bond (`_steps_team`): one task per thread of a team (`kernels.team.Team`; a
+team of one on one thread, and below ``team_min_spheres``), each with the same share of each step's pairs, spheres, bonds and clumps, a barrier after
 each phase; the team does the list builds too, all but those that re-sort the arrays
 (`_team_rebuild`): a sleeping pool thread takes up to a millisecond to wake, so each launch or
 parallel loop of a build would cost that much. Otherwise (a GPU, timing mode, hooks,
@@ -115,8 +113,7 @@ class Engine:
         Periodic width W [m]: x is periodic over [-W/2, W/2) (module docstring); None or 0 =
         not periodic. ValueError when W holds fewer than 3 neighbour cells (2 R_max + skin).
     batched : bool or None
-        On the CPU, run many steps in one kernel launch: on one thread those between two list
-        builds or a bond break (`_steps`); on the team of all threads a whole
+        On the CPU, run many steps in one kernel launch: on the team of all threads a whole
         pose chunk with its list builds, up to a bond break (`_steps_team`). It saves the
         per-step launch and the thread pool's wake-ups. None or True: so; False: one launch
         of parallel loops per step (as on a GPU, always).
@@ -693,31 +690,6 @@ class Engine:
         return self.nb.max_disp2[None]
 
     @ti.kernel
-    def _steps(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32, disp_limit: ti.f64,
-               nbr: ti.template(), hist: ti.template(), buf: ti.template(), half: ti.template(),
-               cohesion: ti.template(), bonds: ti.template(), clumps: ti.template(),
-               periodic: ti.template()) -> ti.i32:
-        """Up to ``count`` steps in one launch, on one thread, poses from rows row0, row0 + 1, ...
-        Stops after the step whose largest displacement since the list build reaches the Verlet
-        limit (2 |d|max >= disp_limit, the host's test in `advance`) or that broke a bond.
-        Returns the steps done."""
-        done = 0
-        broken = 0
-        if ti.static(bonds):
-            broken = self.body_steps.bf.n_broken[None]
-        ti.loop_config(serialize=True)
-        for k in range(count):
-            self._pose_row(row0 + k)
-            self._one_step(n, dt, nbr, hist, buf, half, True, cohesion, bonds, clumps, periodic)
-            done = k + 1
-            if 2.0 * ti.sqrt(self.nb.max_disp2[None]) >= disp_limit:
-                break
-            if ti.static(bonds):
-                if self.body_steps.bf.n_broken[None] != broken:
-                    break   # the host splits the fibre (a step hook) before the next step
-        return done
-
-    @ti.kernel
     def _steps_team(self, n: ti.i32, dt: ti.f64, row0: ti.i32, count: ti.i32,
                     disp_limit: ti.f64, lever: ti.f64, builds_allowed: ti.i32,
                     nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
@@ -1187,13 +1159,7 @@ class Engine:
                 self._deck_candidates(n, self.skin, *block[row, 0:6].tolist())
                 travel = self._deck_travel(block)
             self._toc("neighbours", t0)
-            if batched and self.team == 1:   # up to the first pose that moved the deck half a skin
-                ahead = np.flatnonzero(travel[row:] >= half_skin)
-                count = int(ahead[0]) if len(ahead) else len(block) - row
-                lists = (self.nb.nbr, self.nb.hist, self.nb.buf, self.nb.half)
-                done = self._steps(n, dt, row, count, disp_limit, *lists, *flags)
-                self._disp2 = self.nb.max_disp2[None]
-            elif batched:   # the team builds the lists itself
+            if batched:   # the team builds the lists itself
                 nb = self.nb
                 team = self._team_of(self.team if n >= self.team_min_spheres else 1)
                 # from the host's list length and deck pose of the last build (a checkpoint

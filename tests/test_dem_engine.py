@@ -102,9 +102,9 @@ def test_results_independent_of_thread_count():
 
 
 def test_team_of_threads_gives_the_bits_of_one_launch_per_step():
-    """On two threads the steps between two list builds run in one launch, its threads meeting
+    """On two threads the steps between two re-sorts run in one launch, its threads meeting
     at a barrier after each phase (`kernels.engine.Engine._steps_team`): the same bits as one
-    launch per step on two threads and as one thread, in a launch per list build."""
+    launch per step on two threads and as a team of one thread."""
     one, _ = _bed_state(threads=1)
     team, (_, builds, _, launches, size) = _bed_state(threads=2)
     per_step, (_, builds_b, _, launches_b, _) = _bed_state(threads=2, batched=False)
@@ -117,15 +117,15 @@ def test_team_builds_the_lists_and_the_host_finishes_a_build_that_overflows():
     """Without re-sorts the team also does the list builds (`_team_rebuild`): one launch for
     3000 steps, plus one per build that found the list storage full (66 entries at the first
     build, 128 stored, 190 needed as the bed settles); the host grows the storage and finishes
-    that build. The bits of one launch per step and of one thread, where the host does every
-    build."""
+    that build. The bits of one launch per step, where the host does every build, and of a
+    team of one thread."""
     run = dict(resort_every=0, pair_capacity=66, steps=3000)
     team, (grows, builds, n_pairs, launches, size) = _bed_state(threads=2, **run)
-    one, (grows_a, builds_a, n_pairs_a, launches_a, _) = _bed_state(threads=1, **run)
+    one, (grows_a, builds_a, n_pairs_a, launches_a, size_a) = _bed_state(threads=1, **run)
     per_step, (grows_b, builds_b, *_) = _bed_state(threads=2, batched=False, **run)
-    assert size == (2,) and builds == builds_a == builds_b == launches_a > 20
+    assert size == (2,) and size_a == (1,) and builds == builds_a == builds_b > 20
     assert n_pairs == n_pairs_a > 128 and grows == grows_a == grows_b >= 1
-    assert launches == 1 + grows
+    assert launches == launches_a == 1 + grows
     for x, y, z in zip(team, one, per_step):
         assert np.array_equal(x, y) and np.array_equal(x, z)
 
@@ -347,26 +347,30 @@ def cloud_lists(parallel, period=0.0, box=(0.12, 0.08, 0.04)):
 def test_team_builds_two_level_lists_with_the_bits_of_one_thread(period):
     """The bidisperse cloud in motion (two grids, dead spheres, indices unlike the spatial
     order), with and without a periodic width, 600 steps in one call: the team's own list
-    builds give the state of one thread, where the host does each build."""
+    builds, on one and on two threads, give the state of one launch per step, where the host
+    does each build."""
     import taichi as ti
     from kernels import init_taichi
 
     runs = []
-    for threads in (1, 2):
+    for threads, batched in ((1, None), (2, None), (2, False)):
         init_taichi(threads=threads)
         try:
             eng = cloud_engine(None, period, speed=2.0)
             eng.team_min_spheres = 0
+            eng.batched = batched
             eng.set_pair_table(*(np.full((1, 1), v) for v in (1.0e8, 4.0e7, -0.3, 0.4, 0.01)))
             eng.advance(0.0, 1e-5, np.zeros((600, 12)))
             runs.append(([getattr(eng.state, k).to_numpy() for k in ("pos", "vel", "omega")],
                          eng.nb.builds, eng.launches, eng.team))
         finally:
             ti.reset()
-    (one, builds_one, launches_one, _), (team, builds, launches, size) = runs
-    assert size == 2 and builds == builds_one == launches_one > 3 and launches == 1
-    for x, y in zip(one, team):
-        assert np.array_equal(x, y)
+    (one, builds_one, launches_one, _), (team, builds, launches, size), \
+        (per_step, builds_b, launches_b, _) = runs
+    assert size == 2 and builds == builds_one == builds_b > 3 and launches_b == 600
+    assert launches == launches_one == 1
+    for x, y, z in zip(one, team, per_step):
+        assert np.array_equal(x, y) and np.array_equal(x, z)
 
 
 def test_two_threads_build_the_one_thread_lists():
@@ -545,7 +549,7 @@ def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
     """Clumps on two threads, fed and removed, on a vibrating deck: the team's third phase (each
     clump integrated by one thread, its members' displacements tracked) and its own list builds
     (a re-sort every third build is the host's) give the bits of one launch per step on two
-    threads and of one thread's batches, in fewer launches than the latter."""
+    threads and of a team of one thread."""
     import dataclasses
 
     import test_checkpoint as TC
@@ -562,7 +566,7 @@ def test_team_of_threads_runs_clumps_with_the_bits_of_one_launch_per_step():
         (one, launches_c, _, (_, builds_c)) = _three_ways(
             sc, script, lambda sim: (sim.bodies.cf.count[None], sim.engine.nb.builds))
     assert size == 2 and clumps >= 4 and launches_b == 300 and builds == builds_b == builds_c
-    assert launches < launches_c == builds_c < 60
+    assert launches == launches_c < builds_c < 60   # a launch per re-sort
     _same_state(team, per_step)
     _same_state(team, one)
 
@@ -571,8 +575,8 @@ def test_team_of_threads_runs_fibres_with_the_bits_of_one_launch_per_step():
     """Fibres (one that breaks), clumps and free spheres on a vibrating deck, fed and removed,
     with local damping, on two threads: the team's fibre phases (bonds of frozen spheres cut by
     one thread, each colour of bonds shared out, then damping and integration) give the bits of
-    one launch per step on two threads and of one thread's batches. Each team launch ends at a
-    step that broke a bond, as one thread's batches do."""
+    one launch per step on two threads and of a team of one thread. Each team launch ends at a
+    step that broke a bond."""
     import dataclasses
 
     import test_checkpoint as TC
@@ -584,7 +588,7 @@ def test_team_of_threads_runs_fibres_with_the_bits_of_one_launch_per_step():
             sc, lambda sim: TC._script(sim, lambda s: s),
             lambda sim: (int(sim.bodies.bf.n_broken[None]), sim.engine.steps))
     assert size == 2 and broken == broken_b == broken_c > 0
-    assert launches <= launches_c < steps / 5 and launches_b == steps
+    assert launches == launches_c < steps / 5 and launches_b == steps
     _same_state(team, per_step)
     _same_state(team, one)
 
@@ -620,8 +624,8 @@ def test_team_of_threads_with_a_period_and_cohesion():
     team, launches, size, reach, builds = _periodic_cohesive_run(2, None)
     per_step, launches_b, _, _, builds_b = _periodic_cohesive_run(2, False)
     assert size == 2 and reach > 0 and launches_b == 300
-    # one thread: a launch per list build; the team wraps and builds the lists itself
-    assert launches == 1 < launches_one == builds_one == builds == builds_b
+    # the team, of one or two threads, wraps and builds the lists itself
+    assert launches == launches_one == 1 and builds == builds_one == builds_b > 1
     assert np.abs(one[1]).max() > 0.1   # moving spheres, not a frozen slab
     for x, y, z in zip(one, team, per_step):
         assert np.array_equal(x, y) and np.array_equal(y, z)
