@@ -143,6 +143,9 @@ class Engine:
         self.wall_hist = ti.Vector.field(3, ti.f64, shape=(N_WALL_SLOTS, capacity))
         self.tmp_wall_hist = ti.Vector.field(3, ti.f64, shape=(N_WALL_SLOTS, capacity))
         self.wall_touch = ti.field(ti.i32, shape=capacity)
+        # 1 while a sphere has a pair contact in this step (set by the pair sweep, cleared by the
+        # sphere's sum): most spheres of a sparse bed skip their list entries altogether
+        self.in_contact = ti.field(ti.i32, shape=capacity)
         self.deck_cand = ti.field(ti.i32, shape=capacity)
         self.deck_lever = 0.0   # [m] largest distance from the motion centre to a deck point
         self._deck_ref = None   # deck pose (6,) (theta, u) at the last candidate update
@@ -441,10 +444,11 @@ class Engine:
         """Every listed pair once, from its lower-indexed sphere a (entry k: a -> b of the half
         list): each side's results into its own entry of ``buf`` (k: force, torque of the
         tangential force and rolling torque on a; the mirror b -> a: those on b), with ``touch``
-        set on both when any is nonzero (most listed pairs are apart); the new history into
-        ``hist``. A pair out of reach reads nothing but its flag: a history is nonzero only
-        where ``touch`` is set (after the last step, or by the list build), so only there is it
-        reset. Pairs whose sphere a has left the domain are skipped."""
+        set on both when any is nonzero (most listed pairs are apart), and both spheres marked
+        ``in_contact``; the new history into ``hist``. A pair out of reach reads nothing but its
+        flag: a history is nonzero only where ``touch`` is set (after the last step, or by the
+        list build), so only there is it reset. A pair acts only while both spheres are alive:
+        the contacts of a sphere that has left the domain end with the step it left in."""
         for c in range(self.nb.n_half[None]):
             self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
 
@@ -455,10 +459,12 @@ class Engine:
         s = self.state
         k = half[c].k
         a = half[c].i
+        near = False
         if s.alive[a]:
             b = nbr[k]
             d = self._separation(a, b, periodic)
-            if self._within_reach(a, b, d, cohesion):
+            if self._within_reach(a, b, d, cohesion) and s.alive[b]:
+                near = True
                 hk = hist[k]
                 # some material pair is cohesive: the JKR law for all (a compile-time choice)
                 pair = ti.static(self._pair_jkr if cohesion else self._pair)
@@ -471,16 +477,19 @@ class Engine:
                 buf[k].touch = touch
                 buf[m].touch = touch
                 if touch:
+                    # two threads may both mark one sphere in this phase: the same value
+                    self.in_contact[a] = 1
+                    self.in_contact[b] = 1
                     buf[k].f = fa
                     buf[k].t = ta
                     buf[k].q = qa
                     buf[m].f = -fa   # the reaction on b (negation is exact)
                     buf[m].t = tb
                     buf[m].q = qb
-            elif buf[k].touch:
-                buf[k].touch = 0
-                buf[buf[k].mirror].touch = 0
-                hist[k] = ti.Vector([0.0, 0.0, 0.0])
+        if not near and buf[k].touch:
+            buf[k].touch = 0
+            buf[buf[k].mirror].touch = 0
+            hist[k] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
     def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
@@ -502,17 +511,21 @@ class Engine:
         T = ti.Vector([0.0, 0.0, 0.0])
         Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
         n_roll = 0
+        contact = self.in_contact[i]
+        if contact:
+            self.in_contact[i] = 0   # for the next step's sweep
         if s.alive[i]:
             # gather i's side of each pair from its own entries, in list order: the same sums
             # as evaluating the pair from both sides, in the same order
-            for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                if buf[k].touch:
-                    F += buf[k].f
-                    T += buf[k].t
-                    q = buf[k].q
-                    Tr += q
-                    if q.norm_sqr() > 0.0:
-                        n_roll += 1
+            if contact:
+                for k in range(self.nb.off[i], self.nb.off[i + 1]):
+                    if buf[k].touch:
+                        F += buf[k].f
+                        T += buf[k].t
+                        q = buf[k].q
+                        Tr += q
+                        if q.norm_sqr() > 0.0:
+                            n_roll += 1
             # deck contacts only for a candidate (most spheres are far from every deck surface
             # until the next list build): not even the sphere's position in the deck frame
             old_touch = self.wall_touch[i]

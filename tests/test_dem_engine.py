@@ -239,6 +239,33 @@ def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
     assert np.all(p[4:, 2] < pos[4:, 2])           # free spheres fall
 
 
+@pytest.mark.parametrize("frozen", [0, 1])
+def test_a_frozen_sphere_ends_its_contacts(taichi, frozen):
+    """Two pressed spheres push each other apart (equal and opposite forces). When one is frozen
+    by the integration (below the domain: its ``alive`` set to 0 in the step, not by
+    `set_alive`, so the list is not rebuilt), the pair stops acting at the next step: the
+    other sphere feels no force from it, whichever of the two is the pair's lower index."""
+    from kernels.engine import Engine
+
+    R = 0.002
+    eng = Engine(2, lo=[-0.02, -0.02, -0.02], hi=[0.02, 0.02, 0.02], max_radius=R, skin=0.0005)
+    eng.state.set_pair_table(*(np.full((1, 1), v) for v in (1e7, 4e6, -0.3, 0.5, 0.0)))
+    eng.set_gravity([0.0, 0.0, 0.0])
+    eng.set_particles(pos=np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 2 * R - 1e-5]]),
+                      vel=np.zeros((2, 3)), omega=np.zeros((2, 3)), radius=np.full(2, R),
+                      inv_mass=np.full(2, 1e4), inv_inertia=np.full(2, 1e9), mat=np.zeros(2, int))
+    eng.step(0.0, 1e-7)
+    f = eng.state.force.to_numpy()[:2]
+    assert f[1, 2] > 0.0 and np.array_equal(f[0], -f[1])
+    alive = eng.state.alive.to_numpy()
+    alive[frozen] = 0
+    eng.state.alive.from_numpy(alive)   # as `_integrate_sphere` does below kill_z
+    eng.step(1e-7, 1e-7)
+    assert eng.nb.builds == 1   # the same list
+    assert np.all(eng.state.force.to_numpy()[1 - frozen] == 0.0)
+    assert not eng.nb.buf.to_numpy()["touch"][: eng.nb.n_pairs].any()
+
+
 def test_each_side_of_a_pair_holds_its_own_results(taichi):
     """After every step each listed pair's two entries agree: both flagged or neither, and where
     flagged the higher-indexed side holds exactly minus the other's force. Checked while a dense
