@@ -49,10 +49,11 @@ as before.
 Launches: the host hands `advance` the deck poses of a chunk of steps (the pose table, on the
 device once per chunk). On the CPU one launch runs all the steps of the chunk, up to a step
 that breaks a bond (`_steps_team`): one task per thread of a team (`kernels.team.Team`; a
-team of one on one thread, and below ``team_min_spheres``), each with the same share of each step's pairs, spheres, bonds and clumps, a barrier after
-each phase; the team does the list builds too, all but those that re-sort the arrays
-(`_team_rebuild`): a sleeping pool thread takes up to a millisecond to wake, so each launch or
-parallel loop of a build would cost that much. Otherwise (a GPU, timing mode, hooks,
+team of one on one thread, and below ``team_min_spheres``), each with the same share of
+each step's pairs, spheres, bonds and clumps, a barrier after each phase; the team does the
+list builds too, all but those that re-sort the arrays (`_team_rebuild`): a sleeping pool
+thread takes up to a millisecond to wake, so each launch or parallel loop of a build would
+cost that much. Otherwise (a GPU, timing mode, hooks,
 ``batched=False``) each step is one launch of parallel loops (`_step`). All run the same
 functions in the same order, each pair, sphere, bond and clump on one thread; with Taichi's
 fast math off (`kernels.init_taichi`) they give the same bits.
