@@ -229,7 +229,7 @@ def quick_bed(study, settle_s, run="coupled", seed=1):
 
 def time_quick_bed(study, threads, settle_s, steps):
     """Settle the bed of the study's coupled run for ``settle_s`` [s], then time ``steps`` steps
-    from the same state with one launch per list build (batched) and one launch per step.
+    from the same state with batched launches (a team's chunk of steps) and one launch per step.
     Returns one dict per launch path: spheres, rate [sphere-steps/s], ms/step, list builds."""
     import taichi as ti
 
@@ -272,7 +272,7 @@ def run_quick_bench(args):
     for th in args.threads:
         for r in time_quick_bed(study, th, settle, steps):
             rows.append(r)
-            print(f"threads={th} {'one launch per list build' if r['batched'] else 'one launch per step':26s}: "
+            print(f"threads={th} {'batched launches' if r['batched'] else 'one launch per step':19s}: "
                   f"{r['n']} spheres, {r['rate'] / 1e6:.2f} M sphere-steps/s ({r['step_ms']:.3f} ms/step), "
                   f"{r['list_builds']} list builds, {r['launches']} launches", flush=True)
     if args.json:
