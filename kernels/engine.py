@@ -53,8 +53,8 @@ team of one on one thread, and below ``team_min_spheres``), each with the same s
 each step's pairs, spheres, bonds and clumps, a barrier after each phase; the team does the
 list builds too, all but those that re-sort the arrays (`_team_rebuild`): a sleeping pool
 thread takes up to a millisecond to wake, so each launch or parallel loop of a build would
-cost that much. Otherwise (a GPU, timing mode, hooks,
-``batched=False``) each step is one launch of parallel loops (`_step`). All run the same
+cost that much. Otherwise (a GPU, timing mode, hooks, ``batched=False``) each step is one
+launch of parallel loops (`_step`). All run the same
 functions in the same order, each pair, sphere, bond and clump on one thread; with Taichi's
 fast math off (`kernels.init_taichi`) they give the same bits.
 
@@ -1199,7 +1199,6 @@ class Engine:
                 # no step done: the first needed a build the team may not do (a re-sort)
                 self._need_build = done == 0
                 self._disp2 = nb.max_disp2[None]
-            if batched:
                 for hook in self.step_hooks:
                     hook(self, t + (row + done - 1) * dt, dt)
             else:
