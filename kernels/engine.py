@@ -1,13 +1,15 @@
-"""The DEM step: contacts (each pair once, gathered by both sides), deck contacts, integration
-of free spheres.
+"""The DEM step: contacts (each pair once, summed into both spheres), deck contacts,
+integration of free spheres.
 
 Integration contract (shared with the clump and bond kernels, ``kernels/clump.py``,
 ``kernels/bond.py``), one step of length dt:
 
 (a)+(b) ``contacts``: force[i], torque[i] are *overwritten* with the sum of all contact forces
-        on sphere i and their torques about i's centre (sphere-sphere from the CSR list, gathered
-        from both sides, and deck plates/walls). No float atomics: results do not depend on the
-        thread count. The rolling-resistance torques are summed apart and, for a sphere with
+        on sphere i and their torques about i's centre (sphere-sphere from the half list, each
+        pair once: within a block of ``pair_block`` spheres summed straight into both, otherwise
+        gathered by each side from the pair buffer, `Engine._pair_sweep`; then deck
+        plates/walls). No float atomics, and blocks fixed by the sphere indices: results do not
+        depend on the thread count. The rolling-resistance torques are summed apart and, for a sphere with
         two or more of them, the sum is capped so it cannot reverse the spin within the step
         (``kernels.contact.rolling_total``) before it joins torque[i]. Deck seams count each
         shared plate edge once (``kernels.deck``).
@@ -83,6 +85,9 @@ from kernels.team import Team
 ROLLING_MODELS = ("standard", "relative")
 POSE_ROWS = 4096   # rows of the deck pose table: steps per host chunk
 TEAM_MIN_SPHERES = 500   # smaller beds on several CPU threads: a team of one thread
+# spheres per block of the CPU pair sweep: a pair of two spheres of one block is summed straight
+# into them, only the others go through the pair buffer (`Engine._pair_sweep`)
+PAIR_BLOCK = 256
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -124,11 +129,14 @@ class Engine:
     parallel_scans : bool or None
         The list build's prefix sums and cell fills in parallel; None = on GPU backends, where
         a serial loop would run on one GPU thread (`kernels.neighbour.CellGrid`).
+    pair_block : int or None
+        Spheres per block of the pair sweep (`_pair_sweep`); None = ``PAIR_BLOCK`` on the CPU,
+        1 on a GPU (every pair through the pair buffer).
     """
 
     def __init__(self, capacity, lo, hi, max_radius, skin=None, clamp_normal_force=False,
                  rolling_model="standard", resort_every=25, pair_capacity=None, period_x=None, batched=None,
-                 small_radius=0.0, parallel_scans=None):
+                 small_radius=0.0, parallel_scans=None, pair_block=None):
         if rolling_model not in ROLLING_MODELS:
             raise ValueError(f"rolling_model: {rolling_model!r} not in {ROLLING_MODELS}")
         self.clamp = bool(clamp_normal_force)
@@ -182,6 +190,12 @@ class Engine:
         cfg = ti.lang.impl.current_cfg()
         self.batched = batched
         self.on_cpu = cfg.arch == ti.cpu
+        self.pair_block = int(pair_block or (PAIR_BLOCK if self.on_cpu else 1))
+        # the sums of the pairs within a block, besides force and torque: rolling torques and
+        # their count, and 1 while a sphere has such sums in this step (`_sweep_block`)
+        self.roll_sum = ti.Vector.field(3, ti.f64, shape=capacity)
+        self.roll_count = ti.field(ti.i32, shape=capacity)
+        self.block_summed = ti.field(ti.i32, shape=capacity)
         # CPU threads that share one launch of many steps (`_steps_team`)
         self.team = 1
         if self.on_cpu and not cfg.make_cpu_multithreading_loop:
@@ -293,18 +307,10 @@ class Engine:
 
     # -------------------------------------------------------------- kernels
     @ti.func
-    def _separation(self, a, b, periodic: ti.template()):
-        """x_a - x_b [m], the nearest image across a periodic width."""
-        d = self.state.pos[a] - self.state.pos[b]
-        if ti.static(periodic):
-            d = min_image(d, self.nb.period_f[None], self.nb.inv_period_f[None])
-        return d
-
-    @ti.func
     def _pair(self, a, b, d, dt, hk):
         """Force on a, torques on a and b (tangential force, then rolling resistance: qa, qb),
         new history, for the overlapping pair (a, b) at separation d = x_a - x_b [m] (the sweep
-        calls it only for pairs within reach, `_within_reach`) with history hk."""
+        calls it only for pairs within reach, `_sweep_entry`) with history hk."""
         s = self.state
         ra = s.radius[a]
         rb = s.radius[b]
@@ -431,40 +437,66 @@ class Engine:
         return f, t, tr
 
     @ti.func
-    def _within_reach(self, a, b, d, cohesion: ti.template()):
-        """True when the pair (a, b) at separation d = x_a - x_b [m] may exert a force:
-        overlapping, or for the JKR law within its reach."""
-        reach = self.state.radius[a] + self.state.radius[b]
-        if ti.static(cohesion):
-            reach += self.reach_f[None]
-        return d.dot(d) < reach * reach
-
-    @ti.func
-    def _pair_sweep(self, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
-                    half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
+    def _pair_sweep(self, n, hist: ti.template(), buf: ti.template(), half: ti.template(), dt,
+                    cohesion: ti.template(), periodic: ti.template()):
         """Every listed pair once, from its lower-indexed sphere a (entry k: a -> b of the half
-        list): each side's results into its own entry of ``buf`` (k: force, torque of the
-        tangential force and rolling torque on a; the mirror b -> a: those on b), with ``touch``
-        set on both when any is nonzero (most listed pairs are apart), and both spheres marked
-        ``in_contact``; the new history into ``hist``. A pair out of reach reads nothing but its
-        flag: a history is nonzero only where ``touch`` is set (after the last step, or by the
-        list build), so only there is it reset. A pair acts only while both spheres are alive:
-        the contacts of a sphere that has left the domain end with the step it left in."""
-        for c in range(self.nb.n_half[None]):
-            self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
+        list), block by block of ``pair_block`` spheres (`_sweep_block`; with blocks of one,
+        entry by entry). A pair within a block adds its results straight into the sums of its
+        two spheres (force, torque, ``roll_sum`` and ``roll_count``), in the block's list order;
+        any other pair puts each side's results into its own entry of ``buf`` (k: force, torque
+        of the tangential force and rolling torque on a; the mirror b -> a: those on b), with
+        ``touch`` set to 1 on both when any is nonzero (most listed pairs are apart), and both
+        spheres marked ``in_contact``, for the sphere's sum to gather (`_sphere_sum`). The
+        new history goes into ``hist``, and ``touch`` of a pair within a block is 2 while it
+        touches (its history flag alone). A pair out of reach reads nothing but its flag: a
+        history is nonzero only where ``touch`` is set (after the last step, or by the list
+        build), so only there is it reset. A pair acts only while both spheres are alive: the
+        contacts of a sphere that has left the domain end with the step it left in.
+
+        The blocks are fixed by the sphere indices, never by the thread count: each sphere's sums
+        are made in the same order, so the same bits, on any number of threads."""
+        if ti.static(self.pair_block == 1):
+            for c in range(self.nb.n_half[None]):
+                self._sweep_entry(c, 0, hist, buf, half, dt, cohesion, periodic)
+        else:
+            for blk in range(self._blocks(n)):
+                self._sweep_block(blk, n, hist, buf, half, dt, cohesion, periodic)
 
     @ti.func
-    def _sweep_entry(self, c, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
-                     half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
-        """Entry c of the half list: the pair's step of `_pair_sweep`."""
+    def _blocks(self, n):
+        """Blocks of the pair sweep for n spheres."""
+        return (n + ti.static(self.pair_block - 1)) // ti.static(self.pair_block)
+
+    @ti.func
+    def _sweep_block(self, blk, n, hist: ti.template(), buf: ti.template(), half: ti.template(),
+                     dt, cohesion: ti.template(), periodic: ti.template()):
+        """Block blk of `_pair_sweep`: the half-list entries of its spheres (contiguous: the half
+        list is in sphere order)."""
+        i0 = blk * ti.static(self.pair_block)
+        i1 = ti.min(i0 + ti.static(self.pair_block), n)
+        # one flat loop over the block's entries: a loop per sphere (2 to 3 entries each) and
+        # its sphere's data read once were 13 % slower
+        for c in range(self.nb.half_off[i0], self.nb.half_off[i1]):
+            self._sweep_entry(c, i1, hist, buf, half, dt, cohesion, periodic)
+
+    @ti.func
+    def _sweep_entry(self, c, end, hist: ti.template(), buf: ti.template(), half: ti.template(),
+                     dt, cohesion: ti.template(), periodic: ti.template()):
+        """Entry c of the half list: the pair's step of `_pair_sweep`; ``end`` is the end of
+        the block of its sphere a (a pair with b < end lies within the block)."""
         s = self.state
         k = half[c].k
         a = half[c].i
+        b = half[c].j
         near = False
         if s.alive[a]:
-            b = nbr[k]
-            d = self._separation(a, b, periodic)
-            if self._within_reach(a, b, d, cohesion) and s.alive[b]:
+            d = s.pos[a] - s.pos[b]   # x_a - x_b [m], the nearest image across a periodic width
+            if ti.static(periodic):
+                d = min_image(d, self.nb.period_f[None], self.nb.inv_period_f[None])
+            reach = s.radius[a] + s.radius[b]   # overlapping, or for the JKR law within reach
+            if ti.static(cohesion):
+                reach += self.reach_f[None]
+            if d.dot(d) < reach * reach and s.alive[b]:
                 near = True
                 hk = hist[k]
                 # some material pair is cohesive: the JKR law for all (a compile-time choice)
@@ -474,32 +506,60 @@ class Engine:
                     hist[k] = h
                 touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
                                 or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
-                m = buf[k].mirror
-                buf[k].touch = touch
-                buf[m].touch = touch
-                if touch:
-                    # two threads may both mark one sphere in this phase: the same value
-                    self.in_contact[a] = 1
-                    self.in_contact[b] = 1
-                    buf[k].f = fa
-                    buf[k].t = ta
-                    buf[k].q = qa
-                    buf[m].f = -fa   # the reaction on b (negation is exact)
-                    buf[m].t = tb
-                    buf[m].q = qb
+                within = False
+                if ti.static(self.pair_block > 1):
+                    within = b < end
+                if within:
+                    buf[k].touch = 2 * touch
+                    if touch:
+                        self._add_to_sums(a, fa, ta, qa)
+                        self._add_to_sums(b, -fa, tb, qb)   # the reaction on b (exact negation)
+                else:
+                    m = buf[k].mirror
+                    buf[k].touch = touch
+                    buf[m].touch = touch
+                    if touch:
+                        # two threads may both mark one sphere in this phase: the same value
+                        self.in_contact[a] = 1
+                        self.in_contact[b] = 1
+                        buf[k].f = fa
+                        buf[k].t = ta
+                        buf[k].q = qa
+                        buf[m].f = -fa   # the reaction on b (negation is exact)
+                        buf[m].t = tb
+                        buf[m].q = qb
         if not near and buf[k].touch:
             buf[k].touch = 0
             buf[buf[k].mirror].touch = 0
             hist[k] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
+    def _add_to_sums(self, i, f, t, q):
+        """One contact's force f [N], torque t and rolling torque q [N m] added to sphere i's
+        sums of its block's pairs (`_sweep_block`): the first of the step starts them (and sets
+        ``block_summed``), so a sphere without such a contact costs nothing."""
+        s = self.state
+        rolls = ti.cast(q.norm_sqr() > 0.0, ti.i32)
+        if self.block_summed[i]:
+            s.force[i] = s.force[i] + f
+            s.torque[i] = s.torque[i] + t
+            self.roll_sum[i] = self.roll_sum[i] + q
+            self.roll_count[i] = self.roll_count[i] + rolls
+        else:
+            self.block_summed[i] = 1
+            s.force[i] = f
+            s.torque[i] = t
+            self.roll_sum[i] = q
+            self.roll_count[i] = rolls
+
+    @ti.func
     def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                       half: ti.template(), integrate: ti.template(), cohesion: ti.template(),
                       periodic: ti.template()):
-        """Each sphere's force and torque: the pair results of `_pair_sweep` gathered in list
-        order, then the deck contacts; with ``integrate``, the free sphere is then integrated
-        (`_integrate_sphere`)."""
-        self._pair_sweep(nbr, hist, buf, half, dt, cohesion, periodic)
+        """Each sphere's force and torque: the pair results of `_pair_sweep` (the sums within
+        its block, then the buffered results gathered in list order), then the deck contacts;
+        with ``integrate``, the free sphere is then integrated (`_integrate_sphere`)."""
+        self._pair_sweep(n, hist, buf, half, dt, cohesion, periodic)
         for i in range(n):
             self._sphere_sum(i, dt, buf, integrate)
 
@@ -512,15 +572,21 @@ class Engine:
         T = ti.Vector([0.0, 0.0, 0.0])
         Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
         n_roll = 0
+        if ti.static(self.pair_block > 1):
+            if self.block_summed[i]:   # the sums of the pairs within i's block
+                self.block_summed[i] = 0   # for the next step's sweep
+                F = s.force[i]
+                T = s.torque[i]
+                Tr = self.roll_sum[i]
+                n_roll = self.roll_count[i]
         contact = self.in_contact[i]
         if contact:
             self.in_contact[i] = 0   # for the next step's sweep
         if s.alive[i]:
-            # gather i's side of each pair from its own entries, in list order: the same sums
-            # as evaluating the pair from both sides, in the same order
+            # gather i's side of each buffered pair from its own entries, in list order
             if contact:
                 for k in range(self.nb.off[i], self.nb.off[i + 1]):
-                    if buf[k].touch:
+                    if buf[k].touch == 1:
                         F += buf[k].f
                         T += buf[k].t
                         q = buf[k].q
@@ -749,9 +815,7 @@ class Engine:
                     builds += 1
                 if member == 0:
                     self._pose_row(row0 + k)   # read only after the barrier below
-                c0, c1 = team.share(member, self.nb.n_half[None])
-                for c in range(c0, c1):
-                    self._sweep_entry(c, nbr, hist, buf, half, dt, cohesion, periodic)
+                self._team_sweep(team, member, n, hist, buf, half, dt, cohesion, periodic)
                 if team.barrier():
                     break
                 c0, c1 = team.share(member, n)
@@ -779,6 +843,23 @@ class Engine:
         if team.failed():
             self.team_done[None] = -1
         return self.team_done[None]
+
+    @ti.func
+    def _team_sweep(self, team: ti.template(), member, n, hist: ti.template(), buf: ti.template(),
+                    half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
+        """Member ``member``'s part of `_pair_sweep` (`_steps_team`): its share of the half
+        list; with blocks, the blocks whose first entry falls in that share (the last member
+        also takes those that start at its end: blocks without pairs at the end of the list)."""
+        c0, c1 = team.share(member, self.nb.n_half[None])
+        if ti.static(self.pair_block == 1):
+            for c in range(c0, c1):
+                self._sweep_entry(c, 0, hist, buf, half, dt, cohesion, periodic)
+        else:
+            last = member == ti.static(team.size - 1)
+            for blk in range(self._blocks(n)):
+                h = self.nb.half_off[blk * ti.static(self.pair_block)]
+                if h >= c0 and (h < c1 or last):
+                    self._sweep_block(blk, n, hist, buf, half, dt, cohesion, periodic)
 
     @ti.func
     def _team_bonds(self, team: ti.template(), member, n, dt):
@@ -879,6 +960,13 @@ class Engine:
                     _serial_scan(grid.count, grid.start, ti.static(grid.n_used + 1))
                     for i in range(n):
                         grid.place_one(i)
+            stop = team.barrier()
+            if stop:
+                break
+            for grid in ti.static(nb.grids()):
+                c0, c1 = team.share(member, n)
+                for m in range(c0, c1):
+                    grid.copy_binned(m)
             stop = team.barrier()
             if stop:
                 break

@@ -4,7 +4,8 @@ Built every few steps (when some sphere has moved more than half the skin since 
 
 1. bin the live spheres into a uniform grid (cell size >= largest diameter + skin) by a
    counting sort: integer atomic counts, a prefix sum and a fill, so the order of spheres in a
-   cell is the index order whatever the thread count. On the CPU the prefix sums and the fill
+   cell is the index order whatever the thread count; each slot also gets a copy of its
+   sphere's position and radius (``binned``), which the scan of step 3 reads in a row. On the CPU the prefix sums and the fill
    are serial loops; on GPU backends (``parallel_scans``) they run in parallel: a chunked
    prefix sum (`exclusive_scan`), a fill by integer atomics, then each cell sorted back into
    index order -- the same integers, so the same lists, either way;
@@ -13,8 +14,9 @@ Built every few steps (when some sphere has moved more than half the skin since 
    loop gathers each pair from both sides, no float atomics), prefix-sum them into CSR offsets;
    each entry i -> j gets its mirror, the entry j -> i: the step evaluates a pair once, from
    its lower-indexed sphere, which also keeps the pair's tangential history, and writes each
-   side's results into that side's entry; the lower-indexed entries also form the half list
-   that the step loops over;
+   side's results into that side's entry (or, for a pair within one block of spheres, straight
+   into both spheres' sums, `kernels.engine.Engine._pair_sweep`); the lower-indexed entries
+   also form the half list that the step loops over;
    if the total exceeds the capacity an overflow flag is set and nothing is written: the host
    grows the storage and rebuilds (never a silent truncation);
 4. fill the list, carrying the tangential history of pairs that were already listed.
@@ -188,6 +190,9 @@ class CellGrid:
         self.count = ti.field(ti.i32, shape=self.n_buckets + 1)
         self.start = ti.field(ti.i32, shape=self.n_buckets + 2)
         self.spheres = ti.field(ti.i32, shape=state.capacity)   # sphere indices, bucket order
+        # (x, y, z [m], radius [m]) of spheres[m]: the list build reads a run of cells as one run
+        # of 32-byte rows, not a 128-byte record per candidate scattered over the state
+        self.binned = ti.Vector.field(4, ti.f64, shape=state.capacity)
         self.bucket = ti.field(ti.i32, shape=state.capacity)
         self.chunk_sum, self.chunk_off = _scan_fields(max(self.n_buckets + 1, state.capacity))
         if self.parallel:
@@ -279,6 +284,9 @@ class CellGrid:
             ti.loop_config(serialize=True)
             for i in range(n):
                 self.place_one(i)
+        ti.loop_config(serialize=LOOPS.serial)
+        for m in range(n):
+            self.copy_binned(m)
 
     @ti.func
     def bin_one(self, i, n_used, small_radius, periodic: ti.template()):
@@ -297,6 +305,13 @@ class CellGrid:
                     b = c
         self.bucket[i] = b
         ti.atomic_add(self.count[b], 1)
+
+    @ti.func
+    def copy_binned(self, m):
+        """Position and radius of the sphere in bucket slot m into ``binned`` (after the fill)."""
+        j = self.spheres[m]
+        x = self.state.pos[j]
+        self.binned[m] = ti.Vector([x[0], x[1], x[2], self.state.radius[j]])
 
     @ti.func
     def place_one(self, i):
@@ -424,11 +439,12 @@ class Neighbours:
         vec3 = ti.types.vector(3, ti.f64)
         self.buf = ti.Struct.field({"f": vec3, "t": vec3, "q": vec3, "touch": ti.i32,
                                     "mirror": ti.i32}, shape=pair_capacity, layout=ti.Layout.SOA)
-        # the half list: positions c < n_half hold one entry k (i -> j, j > i) of each pair and
-        # its sphere i, so the step visits each pair once in one flat loop, without testing
-        # j > i entry by entry (a branch that mispredicts about half the time)
-        self.half = ti.Struct.field({"k": ti.i32, "i": ti.i32}, shape=pair_capacity,
-                                    layout=ti.Layout.SOA)
+        # the half list: positions c < n_half hold one entry k (i -> j, j > i) of each pair, its
+        # spheres i and j, so the step visits each pair once in one flat loop, without testing
+        # j > i entry by entry (a branch that mispredicts about half the time), and reads j
+        # without the entry (a dependent load fewer before j's position)
+        self.half = ti.Struct.field({"k": ti.i32, "i": ti.i32, "j": ti.i32},
+                                    shape=pair_capacity, layout=ti.Layout.SOA)
         self.old_nbr = ti.field(ti.i32, shape=pair_capacity)
         self.old_hist = ti.Vector.field(3, ti.f64, shape=pair_capacity)
         self.n_pairs = 0
@@ -475,17 +491,18 @@ class Neighbours:
         old_hist[k] = hist[k]
 
     @ti.func
-    def _consider(self, i, xi, ri, skin, j, cnt, write: ti.template(), nbr: ti.template(),
+    def _consider(self, i, xi, ri, skin, j, xr, cnt, write: ti.template(), nbr: ti.template(),
                   hist: ti.template(), old_nbr: ti.template(), old_hist: ti.template(),
                   periodic: ti.template()):
         """List candidate j of sphere i (at xi, radius ri [m]) if it lies within r_i + r_j + skin
-        and may touch; returns the count of i's listed neighbours so far. ``write``: FILL writes
-        entry off[i] + cnt (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept``
-        (its first KEPT neighbours: the fill copies them instead of scanning again)."""
+        and may touch (xr: j's position and radius, from the grid's ``binned``); returns the
+        count of i's listed neighbours so far. ``write``: FILL writes entry off[i] + cnt
+        (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept`` (its first KEPT
+        neighbours: the fill copies them instead of scanning again)."""
         s = self.state
         if j != i:
-            cut = ri + s.radius[j] + skin
-            r = xi - s.pos[j]
+            cut = ri + xr[3] + skin
+            r = xi - ti.Vector([xr[0], xr[1], xr[2]])
             if ti.static(periodic):
                 r = min_image(r, self.period_f[None], self.inv_period_f[None])
             # nested, not `and`: Taichi evaluates both operands, and the exclusion reads the
@@ -539,8 +556,8 @@ class Neighbours:
             for p in range(pieces):
                 begin, end = grid.run_range(first + p, last, large_only)
                 for m in range(begin, end):
-                    cnt = self._consider(i, xi, ri, skin, grid.spheres[m], cnt, write, nbr, hist,
-                                         old_nbr, old_hist, periodic)
+                    cnt = self._consider(i, xi, ri, skin, grid.spheres[m], grid.binned[m], cnt,
+                                         write, nbr, hist, old_nbr, old_hist, periodic)
         return cnt
 
     @ti.func
@@ -705,6 +722,7 @@ class Neighbours:
             if nbr[k] > i:
                 half[c].k = k
                 half[c].i = i
+                half[c].j = nbr[k]
                 c += 1
 
     # ------------------------------------------------------------------- host

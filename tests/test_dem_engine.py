@@ -73,7 +73,7 @@ def test_energy_conserved_elastic_frictionless_bed(taichi):
 
 
 def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=0.015, arch="cpu",
-               batched=None, team_min_spheres=0):
+               batched=None, team_min_spheres=0, pair_block=16):
     import taichi as ti
     from kernels import init_taichi
 
@@ -83,6 +83,7 @@ def _bed_state(threads=None, resort_every=1, pair_capacity=None, steps=300, top=
                          pair_capacity=pair_capacity)
         sim.engine.batched = batched
         sim.engine.team_min_spheres = team_min_spheres   # 0: all threads, even for 120 spheres
+        sim.engine.pair_block = pair_block   # 16: 8 blocks, pairs within and across them
         sim.advance(steps)
         out = sim.by_id("pos", "vel", "omega")
         info = (sim.engine.nb.grows, sim.engine.nb.builds, sim.engine.nb.n_pairs,
@@ -99,6 +100,49 @@ def test_results_independent_of_thread_count():
     assert info[1] > 2  # several list builds (with re-sorts) happened
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
+
+
+def test_pair_blocks_change_only_the_order_of_the_sums():
+    """Blocks of the pair sweep sum a pair within a block straight into its spheres, the others
+    through the buffer: blocks of one sphere (every pair buffered and gathered by each side in
+    list order), of 16 and of 256 (one block) give the same forces and torques to rounding
+    after the first step (1e-12 of the largest), and the same list."""
+    import taichi as ti
+    from kernels import init_taichi
+
+    init_taichi(threads=1)
+    try:
+        sim = Simulation(bed(count=120, top=0.015))
+        sim.advance(10000)   # most beads have landed: a bed in contact
+        state = sim.by_id("pos", "vel", "omega")
+    finally:
+        ti.reset()
+    got, flags = [], []
+    for block in (1, 16, 256):
+        init_taichi(threads=1)
+        try:
+            sim = Simulation(bed(count=120, top=0.015))
+            sim.engine.pair_block = block
+            sim.engine.state.upload(**dict(zip(("pos", "vel", "omega"), state)))
+            sim.engine._need_build = True
+            sim.advance(1)
+            eng = sim.engine
+            got.append((eng.state.force.to_numpy()[:120], eng.state.torque.to_numpy()[:120],
+                        eng.nb.nbr.to_numpy()[: eng.nb.n_pairs]))
+            flags.append(np.bincount(eng.nb.buf.to_numpy()["touch"][: eng.nb.n_pairs],
+                                     minlength=3))
+        finally:
+            ti.reset()
+    # touching pairs buffered (flag 1, on both sides) and within a block (2): all buffered in
+    # blocks of one, some of each in blocks of 16, none buffered in one block
+    assert flags[0][2] == 0 and flags[0][1] > 0 and flags[1][1] > 0 and flags[1][2] > 0
+    assert flags[2][1] == 0 and 2 * flags[2][2] == flags[0][1]
+    (f1, t1, l1), *others = got
+    assert np.count_nonzero(np.linalg.norm(f1, axis=1) > 0) > 50   # most spheres touch
+    for f, t, lst in others:
+        assert np.array_equal(lst, l1)
+        assert np.abs(f - f1).max() <= 1e-12 * np.abs(f1).max()
+        assert np.abs(t - t1).max() <= 1e-12 * np.abs(t1).max()
 
 
 def test_team_of_threads_gives_the_bits_of_one_launch_per_step():
@@ -266,13 +310,19 @@ def test_a_frozen_sphere_ends_its_contacts(taichi, frozen):
     assert not eng.nb.buf.to_numpy()["touch"][: eng.nb.n_pairs].any()
 
 
-def test_each_side_of_a_pair_holds_its_own_results(taichi):
-    """After every step each listed pair's two entries agree: both flagged or neither, and where
-    flagged the higher-indexed side holds exactly minus the other's force. Checked while a dense
-    cloud of beads collides, so contacts begin and end between list builds."""
+@pytest.mark.parametrize("block", [1, 16])
+def test_each_side_of_a_pair_holds_its_own_results(taichi, block):
+    """After every step each listed pair's two entries agree: for a pair through the buffer
+    (its spheres in two blocks of the sweep), both flagged or neither, and where flagged the
+    higher-indexed side holds exactly minus the other's force; a pair within a block is flagged
+    (2) on its lower side only, the other never. Checked while a dense cloud of beads collides,
+    so contacts begin and end between list builds: blocks of one sphere (every pair buffered)
+    and of 16 (both kinds)."""
     sim = Simulation(bed(count=150, top=0.015))
+    sim.engine.pair_block = block   # before the first step compiles the sweep
     nb = sim.engine.nb
-    touching = ended = 0
+    touching = {1: 0, 2: 0}
+    ended = 0
     before = None
     for _ in range(40):
         sim.advance(50)
@@ -280,15 +330,25 @@ def test_each_side_of_a_pair_holds_its_own_results(taichi):
         k = np.arange(nb.n_pairs)
         m = buf["mirror"][k]
         assert np.array_equal(buf["mirror"][m], k)
-        assert np.array_equal(buf["touch"][k], buf["touch"][m])
-        on = np.flatnonzero(buf["touch"][k])
+        n = sim.engine.state.n
+        owner = np.repeat(np.arange(n), np.diff(nb.off.to_numpy()[: n + 1]))
+        other = nb.nbr.to_numpy()[k]
+        within = owner // block == other // block
+        flag = buf["touch"][k]
+        lower = other > owner
+        assert np.array_equal(flag[~within], flag[m[~within]])
+        assert set(flag[within & lower]) <= {0, 2} and not flag[within & ~lower].any()
+        assert set(flag[~within]) <= {0, 1}
+        on = np.flatnonzero(flag == 1)
         assert np.array_equal(buf["f"][m[on]], -buf["f"][on])
-        touching += len(on)
-        flags = buf["touch"][k].astype(bool)
+        for v in (1, 2):
+            touching[v] += np.count_nonzero(flag == v)
+        flags = flag.astype(bool)
         if before is not None and nb.builds == before[0]:   # the same list: contacts that ended
             ended += np.count_nonzero(before[1] & ~flags)
         before = (nb.builds, flags)
-    assert touching > 0 and ended > 0
+    assert touching[1] > 0 and ended > 0
+    assert (touching[2] > 0) == (block > 1)
 
 
 @pytest.mark.parametrize("period", [0.0, 0.12])
