@@ -135,7 +135,8 @@ def slip_damping(gamma, m_slip, dt):
     step and the Hertz contact time do not see. Here the damping over one step is integrated
     exactly for the slip alone, factor exp(-x): the coefficient becomes
     gamma (1 - exp(-x)) / x, = gamma (1 - x/2 + ...) on resolved contacts (x << 1: the explicit
-    law to first order) and never more than m_slip / dt.
+    law to first order) and never more than m_slip / dt. Up to x = 0.125 (resolved contacts:
+    about 0.05 on the bench beds) the factor is its power series (`_slip_series`).
 
     Parameters
     ----------
@@ -147,10 +148,32 @@ def slip_damping(gamma, m_slip, dt):
         Time step [s].
     """
     x = gamma * dt / m_slip
-    factor = 1.0 - x / 2.0 + x * x / 6.0  # series of (1 - exp(-x)) / x, exact to 4e-14 here
-    if x > 1e-4:
+    factor = _slip_series(x)   # resolved contacts: x about 0.05
+    if x > SLIP_SERIES_MAX:
         factor = (1.0 - ti.exp(-x)) / x
     return gamma * factor
+
+
+SLIP_SERIES_MAX = 0.125   # x up to which `_slip_series` is used (its first term left out: 5e-19)
+_SLIP_COEF = [1.0 / math.factorial(k + 1) for k in range(11)]
+
+
+@ti.func
+def _slip_series(x):
+    """(1 - exp(-x)) / x = sum over k of (-x)^k / (k + 1)!, k = 0..10, for 0 <= x <= 0.125
+    (to the last bits: the series alternates with falling terms; the first left out is below
+    5e-19). Evaluated by pairs of terms (Estrin's scheme), so that it waits on four products
+    in a row rather than eleven; cheaper than exp and its division, and without the
+    cancellation of 1 - exp(-x)."""
+    c = ti.static(_SLIP_COEF)
+    y = -x
+    y2 = y * y
+    y4 = y2 * y2
+    y8 = y4 * y4
+    q0 = (c[0] + c[1] * y) + (c[2] + c[3] * y) * y2
+    q1 = (c[4] + c[5] * y) + (c[6] + c[7] * y) * y2
+    q2 = (c[8] + c[9] * y) + c[10] * y2
+    return (q0 + q1 * y4) + q2 * y8
 
 
 @ti.func

@@ -103,12 +103,13 @@ def _track(sim, overlap_of, n_steps):
 def test_slip_damping_is_the_exact_step_integral(taichi):
     """`slip_damping` returns gamma (1 - exp(-x)) / x, x = gamma dt / m_slip, for x from 1e-9
     to 30, against numpy's expm1 (which keeps the digits that 1 - exp(-x) cancels), within
-    the error of its two forms: below x = 1e-4 the series 1 - x/2 + x^2/6 (the first term left
-    out, x^3/24, is below 5e-14), above it 1 - exp(-x), which loses the digits of x (about
-    eps / x, 4 units of eps / x allowed); and it never exceeds m_slip / dt."""
-    from kernels.contact import slip_damping
+    the error of its two forms: up to x = 0.125 the power series to its 11th term (4 units of
+    eps), above it 1 - exp(-x), which loses the digits of x (about eps / x, 4 units of eps / x
+    allowed); and it never exceeds m_slip / dt."""
+    from kernels.contact import SLIP_SERIES_MAX, slip_damping
 
-    x = np.r_[np.geomspace(1e-9, 30.0, 200), 1e-4 * (1 + np.array([-1e-12, 0.0, 1e-12]))]
+    edge = SLIP_SERIES_MAX * (1 + np.array([-1e-12, 0.0, 1e-12]))
+    x = np.r_[np.geomspace(1e-9, 30.0, 200), np.linspace(0.0, 0.125, 101)[1:], edge]
     out = taichi.field(taichi.f64, shape=len(x))
     xs = taichi.field(taichi.f64, shape=len(x))
     xs.from_numpy(x)
@@ -122,7 +123,7 @@ def test_slip_damping_is_the_exact_step_integral(taichi):
     got = out.to_numpy()
     want = -np.expm1(-x)
     eps = np.finfo(float).eps
-    bound = np.where(x <= 1e-4, x**3 / 24 + 4 * eps, 4 * eps / np.minimum(x, 1.0))
+    bound = np.where(x <= SLIP_SERIES_MAX, 4 * eps, 4 * eps / np.minimum(x, 1.0))
     assert np.all(np.abs(got - want) / want < bound)
     assert np.all(got <= 1.0)
 
