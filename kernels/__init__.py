@@ -8,8 +8,8 @@ augmented assignment to a field element as an atomic add unless the index is the
 loop's own, which it is not in the loops of a team of threads
 (`kernels.engine.Engine._steps_team`): there each f64 component became a compare-and-swap
 loop, a locked instruction that also stalls the loads around it (15 % of a step on the
-standard bench bed, docs/benchmarks.md). Where threads do share a value (counters, the largest displacement) the
-atomic is spelt out: ``ti.atomic_add``, ``ti.atomic_max``.
+standard bench bed, docs/benchmarks.md). Where threads do share a value (counters, the
+largest displacement) the atomic is spelt out: ``ti.atomic_add``, ``ti.atomic_max``.
 """
 
 from __future__ import annotations

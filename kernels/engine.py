@@ -9,10 +9,10 @@ Integration contract (shared with the clump and bond kernels, ``kernels/clump.py
         pair once: within a block of ``pair_block`` spheres summed straight into both, otherwise
         gathered by each side from the pair buffer, `Engine._pair_sweep`; then deck
         plates/walls). No float atomics, and blocks fixed by the sphere indices: results do not
-        depend on the thread count. The rolling-resistance torques are summed apart and, for a sphere with
-        two or more of them, the sum is capped so it cannot reverse the spin within the step
-        (``kernels.contact.rolling_total``) before it joins torque[i]. Deck seams count each
-        shared plate edge once (``kernels.deck``).
+        depend on the thread count. The rolling-resistance torques are summed apart and, for a
+        sphere with two or more of them, the sum is capped so it cannot reverse the spin within
+        the step (``kernels.contact.rolling_total``) before it joins torque[i]. Deck seams count
+        each shared plate edge once (``kernels.deck``).
 (c)     bond forces of fibres (``body_steps.forces_func``) and ``force_hooks``: callables
         ``hook(engine, t, dt)``, *add* into force/torque.   <-- BOND CALL POINT
 (d)+(e) ``integrate``: semi-implicit Euler for free spheres (body < 0, inv_mass > 0):

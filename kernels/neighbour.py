@@ -5,13 +5,14 @@ Built every few steps (when some sphere has moved more than half the skin since 
 1. bin the live spheres into a uniform grid (cell size >= largest diameter + skin) by a
    counting sort: integer atomic counts, a prefix sum and a fill, so the order of spheres in a
    cell is the index order whatever the thread count; each slot also gets a copy of its
-   sphere's position and radius (``binned``), which the scan of step 3 reads in a row. On the CPU the prefix sums and the fill
-   are serial loops; on GPU backends (``parallel_scans``) they run in parallel: a chunked
-   prefix sum (`exclusive_scan`), a fill by integer atomics, then each cell sorted back into
-   index order -- the same integers, so the same lists, either way;
+   sphere's position and radius (``binned``), which the scan of step 3 reads in a row. On the
+   CPU the prefix sums and the fill are serial loops; on GPU backends (``parallel_scans``) they
+   run in parallel: a chunked prefix sum (`exclusive_scan`), a fill by integer atomics, then
+   each cell sorted back into index order -- the same integers, so the same lists, either way;
 2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured);
-3. count the neighbours of each sphere within r_i + r_j + skin (both directions: the contact
-   loop gathers each pair from both sides, no float atomics), prefix-sum them into CSR offsets;
+3. count the neighbours of each sphere within r_i + r_j + skin (both directions: a pair's side
+   that goes through the pair buffer is gathered from its own entry, no float atomics),
+   prefix-sum them into CSR offsets;
    each entry i -> j gets its mirror, the entry j -> i: the step evaluates a pair once, from
    its lower-indexed sphere, which also keeps the pair's tangential history, and writes each
    side's results into that side's entry (or, for a pair within one block of spheres, straight

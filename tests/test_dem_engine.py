@@ -106,7 +106,7 @@ def test_pair_blocks_change_only_the_order_of_the_sums():
     """Blocks of the pair sweep sum a pair within a block straight into its spheres, the others
     through the buffer: blocks of one sphere (every pair buffered and gathered by each side in
     list order), of 16 and of 256 (one block) give the same forces and torques to rounding
-    after the first step (1e-12 of the largest), and the same list."""
+    after the first step (1e-14 of the largest: a few units of rounding), and the same list."""
     import taichi as ti
     from kernels import init_taichi
 
@@ -141,8 +141,8 @@ def test_pair_blocks_change_only_the_order_of_the_sums():
     assert np.count_nonzero(np.linalg.norm(f1, axis=1) > 0) > 50   # most spheres touch
     for f, t, lst in others:
         assert np.array_equal(lst, l1)
-        assert np.abs(f - f1).max() <= 1e-12 * np.abs(f1).max()
-        assert np.abs(t - t1).max() <= 1e-12 * np.abs(t1).max()
+        assert np.abs(f - f1).max() <= 1e-14 * np.abs(f1).max()
+        assert np.abs(t - t1).max() <= 1e-14 * np.abs(t1).max()
 
 
 def test_team_of_threads_gives_the_bits_of_one_launch_per_step():
