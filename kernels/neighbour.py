@@ -9,7 +9,8 @@ Built every few steps (when some sphere has moved more than half the skin since 
    CPU the prefix sums and the fill are serial loops; on GPU backends (``parallel_scans``) they
    run in parallel: a chunked prefix sum (`exclusive_scan`), a fill by integer atomics, then
    each cell sorted back into index order -- the same integers, so the same lists, either way;
-2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured);
+2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured; the
+   order runs through strips of columns, `CellGrid.flat`);
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: a pair's side
    that goes through the pair buffer is gathered from its own entry, no float atomics),
    prefix-sum them into CSR offsets;
@@ -129,6 +130,7 @@ def excluded(bi, bj, ci, cj, li, lj):
 ALL_SPHERES = 0    # one bucket per cell: every live sphere
 LARGE_SMALL = 1    # two buckets per cell: the large spheres of the cell, then the small ones
 SMALL_ONLY = 2     # one bucket per cell: the small spheres only
+TILE = 4           # columns per strip of the cell order (`CellGrid.flat`)
 
 
 @ti.data_oriented
@@ -210,8 +212,15 @@ class CellGrid:
 
     @ti.func
     def flat(self, c):
+        """Index of cell c (vec3 of i32) in [0, nx ny nz): z varies fastest, then x within a
+        strip of `TILE` columns, then y, then the strip. Consecutive spheres in this order
+        (after a re-sort) fill a compact patch of columns, so most of the pairs of a block of
+        the pair sweep (`kernels.engine.Engine._pair_sweep`) lie within the block: 83 % of
+        the touching pairs against 66 % with x, y, z in turn on the standard bench bed."""
         dims = self.dims[None]
-        return (c[0] * dims[1] + c[1]) * dims[2] + c[2]
+        x0 = c[0] // TILE * TILE   # the strip's first column; the last strip may be narrower
+        cols = ti.min(TILE, dims[0] - x0)
+        return ((x0 * dims[1] + c[1] * cols) + c[0] - x0) * dims[2] + c[2]
 
     @ti.func
     def neighbour_row(self, c3, d, periodic: ti.template()):

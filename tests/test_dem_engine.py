@@ -226,6 +226,34 @@ def test_neighbour_overflow_grows_and_redoes_the_step(threads):
         assert np.array_equal(x, y)
 
 
+def test_cell_order_numbers_every_cell_once_with_z_rows_in_a_row(taichi):
+    """`CellGrid.flat` maps the 7 x 5 x 3 cells (a narrower last strip of columns) one to one
+    onto 0..104; each z-row is a run of consecutive indices (the scan reads a row's buckets
+    as one run), and the columns of a strip follow one another."""
+    import taichi as ti
+
+    from kernels.neighbour import TILE, CellGrid
+    from kernels.state import State
+
+    dims = (7, 5, 3)
+    grid = CellGrid(State(8), np.zeros(3), np.array(dims) - 0.5, 1.0, 0.0)
+    assert grid.dims_host == dims
+    out = ti.field(ti.i32, shape=dims)
+
+    @ti.kernel
+    def number():
+        for c in ti.grouped(out):
+            out[c] = grid.flat(c)
+
+    number()
+    idx = out.to_numpy()
+    assert np.array_equal(np.sort(idx.ravel()), np.arange(idx.size))
+    assert np.all(np.diff(idx, axis=2) == 1)
+    for x in range(dims[0] - 1):
+        if (x + 1) % TILE:   # x and x + 1 in one strip: neighbouring columns
+            assert np.all(idx[x + 1, :, 0] == idx[x, :, 0] + dims[2])
+
+
 def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
     """The CSR list holds exactly the pairs within r_i + r_j + skin (brute force), minus members
     of one clump and bonded neighbours of one fibre; clump members are not integrated here."""
