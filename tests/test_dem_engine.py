@@ -1,9 +1,10 @@
 """Engine-level checks: energy conservation (e = 1, mu = 0), results independent of the thread
 count, spatial re-sort does not change the physics, neighbour-list overflow grows the storage and
-redoes the step, the list skips clump members and bonded fibre neighbours, each pair's two list
-entries hold its two sides' results, and a team of threads sharing one launch of many steps gives
-the bits of one launch per step (with clumps, a periodic width and cohesion too), list builds
-included (two grids; a build that overflows the storage, which the host finishes)."""
+redoes the step, the cell order numbers each cell once with its z-rows in a row, the list skips
+clump members and bonded fibre neighbours, each pair's two list entries hold its two sides'
+results, and a team of threads sharing one launch of many steps gives the bits of one launch
+per step (with clumps, a periodic width and cohesion too), list builds included (two grids; a
+build that overflows the storage, which the host finishes)."""
 
 
 import numpy as np
