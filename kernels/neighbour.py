@@ -12,8 +12,9 @@ Built every few steps (when some sphere has moved more than half the skin since 
 2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured; the
    order runs through strips of columns, `CellGrid.flat`);
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: a pair's side
-   that goes through the pair buffer is gathered from its own entry, no float atomics),
-   prefix-sum them into CSR offsets;
+   that goes through the pair buffer is gathered from its own entry, no float atomics; for a
+   sphere outside clumps and fibres without a branch per candidate), prefix-sum them into CSR
+   offsets;
    each entry i -> j gets its mirror, the entry j -> i: the step evaluates a pair once, from
    its lower-indexed sphere, which also keeps the pair's tangential history, and writes each
    side's results into that side's entry (or, for a pair within one block of spheres, straight
@@ -51,6 +52,7 @@ from kernels import LOOPS
 
 SCAN_CHUNK = 256   # entries one thread adds up in the parallel prefix sum
 KEPT = 32          # neighbours per sphere that the counting pass keeps for the fill
+KEPT_ROW = KEPT + 1   # a row of ``kept``: the last slot takes the candidates past KEPT
 FILL, KEEP = 0, 1     # what a candidate scan does with the neighbours it finds
 
 
@@ -422,7 +424,7 @@ class Neighbours:
         self.small_radius_f[None] = self.small_radius
         self.perm = ti.field(ti.i32, shape=cap)
         self.nbr_count = ti.field(ti.i32, shape=cap)
-        self.kept = ti.field(ti.i32, shape=cap * KEPT)   # the counting pass's finds (`_fill`)
+        self.kept = ti.field(ti.i32, shape=cap * KEPT_ROW)   # the counting pass's finds (`_fill`)
         self.half_count = ti.field(ti.i32, shape=cap)   # per sphere: entries with j > i
         self.half_off = ti.field(ti.i32, shape=cap + 1)
         self.off = ti.field(ti.i32, shape=cap + 1)
@@ -501,31 +503,36 @@ class Neighbours:
         old_hist[k] = hist[k]
 
     @ti.func
-    def _consider(self, i, xi, ri, skin, j, xr, cnt, write: ti.template(), nbr: ti.template(),
-                  hist: ti.template(), old_nbr: ti.template(), old_hist: ti.template(),
-                  periodic: ti.template()):
+    def _consider(self, i, xi, ri, skin, grouped, j, xr, cnt, write: ti.template(),
+                  nbr: ti.template(), hist: ti.template(), old_nbr: ti.template(),
+                  old_hist: ti.template(), periodic: ti.template()):
         """List candidate j of sphere i (at xi, radius ri [m]) if it lies within r_i + r_j + skin
-        and may touch (xr: j's position and radius, from the grid's ``binned``); returns the
-        count of i's listed neighbours so far. ``write``: FILL writes entry off[i] + cnt
+        and may touch (xr: j's position and radius, from the grid's ``binned``; ``grouped``: i
+        belongs to a clump or a fibre, so some candidates may be excluded); returns the count of
+        i's listed neighbours so far. ``write``: FILL writes entry off[i] + cnt
         (`_list_entry`); KEEP (counting pass) keeps j in i's row of ``kept`` (its first KEPT
         neighbours: the fill copies them instead of scanning again)."""
         s = self.state
-        if j != i:
-            cut = ri + xr[3] + skin
-            r = xi - ti.Vector([xr[0], xr[1], xr[2]])
-            if ti.static(periodic):
-                r = min_image(r, self.period_f[None], self.inv_period_f[None])
-            # nested, not `and`: Taichi evaluates both operands, and the exclusion reads the
-            # cold clump and fibre ids, needed only for the few candidates within reach
-            if r.dot(r) < cut * cut:
-                if not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j], s.link[i],
-                                s.link[j]):
-                    if ti.static(write == FILL):
-                        self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
-                    if ti.static(write == KEEP):
-                        if cnt < KEPT:
-                            self.kept[i * KEPT + cnt] = j
-                    cnt += 1
+        cut = ri + xr[3] + skin
+        r = xi - ti.Vector([xr[0], xr[1], xr[2]])
+        if ti.static(periodic):
+            r = min_image(r, self.period_f[None], self.inv_period_f[None])
+        near = r.dot(r) < cut * cut and j != i   # both evaluated: no branch
+        if ti.static(write == KEEP) and not grouped:
+            # nothing excluded: j goes into the next slot whether or not it is near, and
+            # counts only if it is (a branch on near mispredicts for most candidates in reach)
+            self.kept[i * KEPT_ROW + ti.min(cnt, KEPT)] = j
+            cnt += ti.cast(near, ti.i32)
+        elif near:
+            # the exclusion reads the cold clump and fibre ids: only for candidates in reach
+            if not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j], s.link[i],
+                            s.link[j]):
+                if ti.static(write == FILL):
+                    self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
+                if ti.static(write == KEEP):
+                    if cnt < KEPT:
+                        self.kept[i * KEPT_ROW + cnt] = j
+                cnt += 1
         return cnt
 
     @ti.func
@@ -555,6 +562,7 @@ class Neighbours:
         xi = self.state.pos[i]
         ri = self.state.radius[i]
         skin = self.skin_f[None]   # hoisted: loaded once per sphere, not per candidate
+        grouped = self.state.body[i] >= 0 or self.state.chain[i] >= 0
         c3 = grid.cell_of(xi, periodic)
         # a dynamic loop over the 9 z-rows (a static unroll multiplies compile time), each one
         # run of buckets: 9 iterations of the loop, not 27
@@ -566,7 +574,7 @@ class Neighbours:
             for p in range(pieces):
                 begin, end = grid.run_range(first + p, last, large_only)
                 for m in range(begin, end):
-                    cnt = self._consider(i, xi, ri, skin, grid.spheres[m], grid.binned[m], cnt,
+                    cnt = self._consider(i, xi, ri, skin, grouped, grid.spheres[m], grid.binned[m], cnt,
                                          write, nbr, hist, old_nbr, old_hist, periodic)
         return cnt
 
@@ -670,7 +678,7 @@ class Neighbours:
             c = self.nbr_count[i]
             if c <= KEPT:
                 for q in range(c):
-                    self._list_entry(i, self.kept[i * KEPT + q], q, nbr, hist, old_nbr,
+                    self._list_entry(i, self.kept[i * KEPT_ROW + q], q, nbr, hist, old_nbr,
                                      old_hist)
             else:
                 self._scan_neighbours(i, FILL, nbr, hist, old_nbr, old_hist, periodic,
