@@ -123,6 +123,17 @@ def min_image(d, W, inv_W):
 
 
 @ti.func
+def _position_in_row(entries: ti.template(), begin, end, j):
+    """Position of the entry j among entries[begin:end] (-1: none; a row holds j at most once).
+    Without a branch per entry: where the match lies in the row varies from row to row, and a
+    branch on it mispredicts about once per search."""
+    found = -1
+    for q in range(begin, end):
+        found = ti.select(entries[q] == j, q, found)
+    return found
+
+
+@ti.func
 def excluded(bi, bj, ci, cj, li, lj):
     """True for pairs that never touch: same clump, or neighbouring links of one fibre."""
     return (bi >= 0 and bi == bj) or (ci >= 0 and ci == cj and ti.abs(li - lj) <= 1)
@@ -548,9 +559,9 @@ class Neighbours:
             if j > i:
                 oa = ti.min(self.perm[i], self.perm[j])
                 ob = ti.max(self.perm[i], self.perm[j])
-                for q in range(self.old_off[oa], self.old_off[oa + 1]):
-                    if old_nbr[q] == ob:
-                        h = old_hist[q]
+                old = _position_in_row(old_nbr, self.old_off[oa], self.old_off[oa + 1], ob)
+                if old >= 0:
+                    h = old_hist[old]
             hist[k] = h
 
     @ti.func
@@ -713,10 +724,10 @@ class Neighbours:
         for k in range(self.off[i], self.off[i + 1]):
             j = nbr[k]
             if j < i:
-                for q in range(self.off[j], self.off[j + 1]):
-                    if nbr[q] == i:
-                        buf[k].mirror = q
-                        buf[q].mirror = k   # j's entry: written by this sphere only
+                q = _position_in_row(nbr, self.off[j], self.off[j + 1], i)
+                if q >= 0:   # always, in a list that holds each pair from both sides
+                    buf[k].mirror = q
+                    buf[q].mirror = k   # j's entry: written by this sphere only
             else:
                 count += 1
         self.half_count[i] = count
