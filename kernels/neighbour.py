@@ -52,7 +52,7 @@ from kernels import LOOPS
 
 SCAN_CHUNK = 256   # entries one thread adds up in the parallel prefix sum
 KEPT = 32          # neighbours per sphere that the counting pass keeps for the fill
-KEPT_ROW = KEPT + 1   # a row of ``kept``: the last slot takes the candidates past KEPT
+KEPT_ROW = KEPT + 1  # a row of ``kept``: its last slot takes the candidates past KEPT
 FILL, KEEP = 0, 1     # what a candidate scan does with the neighbours it finds
 
 
@@ -585,8 +585,9 @@ class Neighbours:
             for p in range(pieces):
                 begin, end = grid.run_range(first + p, last, large_only)
                 for m in range(begin, end):
-                    cnt = self._consider(i, xi, ri, skin, grouped, grid.spheres[m], grid.binned[m], cnt,
-                                         write, nbr, hist, old_nbr, old_hist, periodic)
+                    cnt = self._consider(i, xi, ri, skin, grouped, grid.spheres[m],
+                                         grid.binned[m], cnt, write, nbr, hist, old_nbr,
+                                         old_hist, periodic)
         return cnt
 
     @ti.func
