@@ -255,9 +255,23 @@ def test_cell_order_numbers_every_cell_once_with_z_rows_in_a_row(taichi):
             assert np.all(idx[x + 1, :, 0] == idx[x, :, 0] + dims[2])
 
 
-def test_list_matches_brute_force_and_skips_clumps_and_bonds(taichi):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_list_matches_brute_force_and_skips_clumps_and_bonds(threads):
     """The CSR list holds exactly the pairs within r_i + r_j + skin (brute force), minus members
-    of one clump and bonded neighbours of one fibre; clump members are not integrated here."""
+    of one clump and bonded neighbours of one fibre; clump members are not integrated here. One
+    thread builds it in one scan; two count first (without a branch per candidate for the
+    spheres outside clumps and fibres), then fill."""
+    import taichi as ti
+    from kernels import init_taichi
+
+    init_taichi(threads=threads)
+    try:
+        _check_list_against_brute_force()
+    finally:
+        ti.reset()
+
+
+def _check_list_against_brute_force():
     from kernels.engine import Engine
 
     rng = np.random.default_rng(1)
