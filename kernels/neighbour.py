@@ -12,9 +12,8 @@ Built every few steps (when some sphere has moved more than half the skin since 
 2. optionally re-sort the sphere arrays in cell order (spatial locality: 1.9x measured; the
    order runs through strips of columns, `CellGrid.flat`);
 3. count the neighbours of each sphere within r_i + r_j + skin (both directions: a pair's side
-   that goes through the pair buffer is gathered from its own entry, no float atomics; for a
-   sphere outside clumps and fibres without a branch per candidate), prefix-sum them into CSR
-   offsets;
+   that goes through the pair buffer is gathered from its own entry, no float atomics; the
+   counting pass without a branch per candidate), prefix-sum them into CSR offsets;
    each entry i -> j gets its mirror, the entry j -> i: the step evaluates a pair once, from
    its lower-indexed sphere, which also keeps the pair's tangential history, and writes each
    side's results into that side's entry (or, for a pair within one block of spheres, straight
@@ -528,21 +527,20 @@ class Neighbours:
         r = xi - ti.Vector([xr[0], xr[1], xr[2]])
         if ti.static(periodic):
             r = min_image(r, self.period_f[None], self.inv_period_f[None])
-        near = r.dot(r) < cut * cut and j != i   # both evaluated: no branch
-        if ti.static(write == KEEP) and not grouped:
-            # nothing excluded: j goes into the next slot whether or not it is near, and
-            # counts only if it is (a branch on near mispredicts for most candidates in reach)
+        keep = r.dot(r) < cut * cut and j != i   # both evaluated: no branch
+        if grouped and keep:
+            # the exclusion reads the cold clump and fibre ids: only for candidates in reach of
+            # a sphere of a clump or fibre (for the others it cannot apply)
+            keep = not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j], s.link[i],
+                                s.link[j])
+        if ti.static(write == KEEP):
+            # j goes into the next slot whether kept or not, and counts only if kept: a branch
+            # on it would mispredict for most candidates in reach
             self.kept[i * KEPT_ROW + ti.min(cnt, KEPT)] = j
-            cnt += ti.cast(near, ti.i32)
-        elif near:
-            # the exclusion reads the cold clump and fibre ids: only for candidates in reach
-            if not excluded(s.body[i], s.body[j], s.chain[i], s.chain[j], s.link[i],
-                            s.link[j]):
-                if ti.static(write == FILL):
-                    self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
-                if ti.static(write == KEEP):
-                    if cnt < KEPT:
-                        self.kept[i * KEPT_ROW + cnt] = j
+            cnt += ti.cast(keep, ti.i32)
+        if ti.static(write == FILL):
+            if keep:
+                self._list_entry(i, j, cnt, nbr, hist, old_nbr, old_hist)
                 cnt += 1
         return cnt
 

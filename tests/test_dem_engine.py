@@ -259,8 +259,8 @@ def test_cell_order_numbers_every_cell_once_with_z_rows_in_a_row(taichi):
 def test_list_matches_brute_force_and_skips_clumps_and_bonds(threads):
     """The CSR list holds exactly the pairs within r_i + r_j + skin (brute force), minus members
     of one clump and bonded neighbours of one fibre; clump members are not integrated here. One
-    thread builds it in one scan; two count first (without a branch per candidate for the
-    spheres outside clumps and fibres), then fill."""
+    thread builds it in one scan; two count first (without a branch per candidate, the
+    exclusions tested only for spheres of clumps and fibres), then fill."""
     import taichi as ti
     from kernels import init_taichi
 
