@@ -6,8 +6,9 @@ Integration contract (shared with the clump and bond kernels, ``kernels/clump.py
 
 (a)+(b) ``contacts``: force[i], torque[i] are *overwritten* with the sum of all contact forces
         on sphere i and their torques about i's centre (sphere-sphere from the half list, each
-        pair once: within a block of ``pair_block`` spheres summed straight into both, otherwise
-        gathered by each side from the pair buffer, `Engine._pair_sweep`; then deck
+        pair once: summed straight into the lower-indexed sphere, and into the other if it lies
+        in the same block of ``pair_block`` spheres, else gathered by it from the pair buffer,
+        `Engine._pair_sweep`; then deck
         plates/walls). No float atomics, and blocks fixed by the sphere indices: results do not
         depend on the thread count. The rolling-resistance torques are summed apart and, for a
         sphere with two or more of them, the sum is capped so it cannot reverse the spin within
@@ -88,6 +89,8 @@ TEAM_MIN_SPHERES = 500   # smaller beds on several CPU threads: a team of one th
 # spheres per block of the CPU pair sweep: a pair of two spheres of one block is summed straight
 # into them, only the others go through the pair buffer (`Engine._pair_sweep`)
 PAIR_BLOCK = 256
+SWEEP_PHASE, SUM_PHASE = 0, 1   # the team's claimed phases (`Team.claim`)
+CHUNK = 256   # half-list entries per claimed chunk of a sweep without blocks
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
@@ -441,16 +444,17 @@ class Engine:
                     cohesion: ti.template(), periodic: ti.template()):
         """Every listed pair once, from its lower-indexed sphere a (entry k: a -> b of the half
         list), block by block of ``pair_block`` spheres (`_sweep_block`; with blocks of one,
-        entry by entry). A pair within a block adds its results straight into the sums of its
-        two spheres (force, torque, ``roll_sum`` and ``roll_count``), in the block's list order;
-        any other pair puts each side's results into its own entry of ``buf`` (k: force, torque
-        of the tangential force and rolling torque on a; the mirror b -> a: those on b), with
-        ``touch`` set to 1 on both when any is nonzero (most listed pairs are apart), and both
-        spheres marked ``in_contact``, for the sphere's sum to gather (`_sphere_sum`). The
-        new history goes into ``hist``, and ``touch`` of a pair within a block is 2 while it
-        touches (its history flag alone). A pair out of reach reads nothing but its flag: a
-        history is nonzero only where ``touch`` is set (after the last step, or by the list
-        build), so only there is it reset. A pair acts only while both spheres are alive: the
+        entry by entry). The results on a (force, torque of the tangential force, rolling
+        torque) go straight into a's sums (force, torque, ``roll_sum`` and ``roll_count``), in
+        the block's list order, and so do those on b if b lies in a's block; else b's results
+        go into b's entry of the pair (the mirror b -> a) in ``buf``, its ``touch`` set to 1
+        when any is nonzero (most listed pairs are apart) and b marked ``in_contact``, for b's
+        sum to gather (`_sphere_sum`). With blocks of one (no sums within a block: the GPU's
+        sweep, entry by entry in parallel) a's results go likewise into entry k. The new
+        history goes into ``hist``; ``touch`` of entry k is 2 while a's results went straight
+        into its sums (then it is the history flag alone). A pair out of reach reads nothing
+        but its flag: a history is nonzero only where ``touch`` is set (after the last step, or
+        by the list build), so only there is it reset. A pair acts only while both spheres are alive: the
         contacts of a sphere that has left the domain end with the step it left in.
 
         The blocks are fixed by the sphere indices, never by the thread count: each sphere's sums
@@ -506,38 +510,48 @@ class Engine:
                     hist[k] = h
                 touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
                                 or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
-                within = False
+                # the reaction on b is -fa (negation is exact)
                 if ti.static(self.pair_block > 1):
-                    within = b < end
-                if within:
+                    # a lies in this block: its side goes straight into its sums, and so does
+                    # b's if b lies in it too; else b's side waits in b's entry for its gather
                     buf[k].touch = 2 * touch
                     if touch:
                         self._add_to_sums(a, fa, ta, qa)
-                        self._add_to_sums(b, -fa, tb, qb)   # the reaction on b (exact negation)
+                    if b < end:
+                        if touch:
+                            self._add_to_sums(b, -fa, tb, qb)
+                    else:
+                        m = buf[k].mirror
+                        buf[m].touch = touch
+                        if touch:
+                            self._buffer(b, m, -fa, tb, qb, buf)
                 else:
                     m = buf[k].mirror
                     buf[k].touch = touch
                     buf[m].touch = touch
                     if touch:
-                        # two threads may both mark one sphere in this phase: the same value
-                        self.in_contact[a] = 1
-                        self.in_contact[b] = 1
-                        buf[k].f = fa
-                        buf[k].t = ta
-                        buf[k].q = qa
-                        buf[m].f = -fa   # the reaction on b (negation is exact)
-                        buf[m].t = tb
-                        buf[m].q = qb
+                        self._buffer(a, k, fa, ta, qa, buf)
+                        self._buffer(b, m, -fa, tb, qb, buf)
         if not near and buf[k].touch:
             buf[k].touch = 0
             buf[buf[k].mirror].touch = 0
             hist[k] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.func
+    def _buffer(self, i, k, f, t, q, buf: ti.template()):
+        """One contact's force f [N], torque t and rolling torque q [N m] on sphere i kept in
+        i's list entry k of ``buf`` for i's gather (`_sphere_sum`), and i marked ``in_contact``
+        (two threads may both mark one sphere in the sweep: the same value)."""
+        self.in_contact[i] = 1
+        buf[k].f = f
+        buf[k].t = t
+        buf[k].q = q
+
+    @ti.func
     def _add_to_sums(self, i, f, t, q):
         """One contact's force f [N], torque t and rolling torque q [N m] added to sphere i's
-        sums of its block's pairs (`_sweep_block`): the first of the step starts them (and sets
-        ``block_summed``), so a sphere without such a contact costs nothing."""
+        sums made as its block is swept (`_sweep_block`): the first of the step starts them
+        (and sets ``block_summed``), so a sphere without such a contact costs nothing."""
         s = self.state
         rolls = ti.cast(q.norm_sqr() > 0.0, ti.i32)
         if self.block_summed[i]:
@@ -556,9 +570,10 @@ class Engine:
     def _contact_loop(self, n, dt, nbr: ti.template(), hist: ti.template(), buf: ti.template(),
                       half: ti.template(), integrate: ti.template(), cohesion: ti.template(),
                       periodic: ti.template()):
-        """Each sphere's force and torque: the pair results of `_pair_sweep` (the sums within
-        its block, then the buffered results gathered in list order), then the deck contacts;
-        with ``integrate``, the free sphere is then integrated (`_integrate_sphere`)."""
+        """Each sphere's force and torque: the pair results of `_pair_sweep` (the sums made as
+        its block was swept, then the buffered results gathered in list order), then the deck
+        contacts; with ``integrate``, the free sphere is then integrated
+        (`_integrate_sphere`)."""
         self._pair_sweep(n, hist, buf, half, dt, cohesion, periodic)
         for i in range(n):
             self._sphere_sum(i, dt, buf, integrate)
@@ -573,7 +588,7 @@ class Engine:
         Tr = ti.Vector([0.0, 0.0, 0.0])  # rolling resistance, capped as a total below
         n_roll = 0
         if ti.static(self.pair_block > 1):
-            if self.block_summed[i]:   # the sums of the pairs within i's block
+            if self.block_summed[i]:   # the sums made as i's block was swept
                 self.block_summed[i] = 0   # for the next step's sweep
                 F = s.force[i]
                 T = s.torque[i]
@@ -779,9 +794,9 @@ class Engine:
         """Up to ``count`` steps in one launch, poses from rows row0, row0 + 1, ..., on the
         CPU threads of ``team`` (`kernels.team.Team`): one task per thread for the whole
         launch. Each thread takes its share (`Team.share`) of each step's phases (the pair
-        sweep, the spheres; with fibres the bonds of each colour, then the spheres'
-        integration; with clumps the clumps), with a barrier after each: a phase reads what
-        the one before wrote. Each pair, sphere, bond and clump is computed by one thread, in
+        sweep and the spheres' sums, then what is left of the others' shares, `Team.claim`;
+        with fibres the bonds of each colour, then the spheres' integration; with clumps the
+        clumps), with a barrier after each: a phase reads what the one before wrote. Each pair, sphere, bond and clump is computed by one thread, in
         the order of `_step`: the same results, bit for bit. Bonds of frozen spheres are cut
         by one thread, in bond order (`kernels.bodies.BodySteps.cut_frozen`). The launch ends
         after a step that broke a bond (the host splits the fibre).
@@ -818,9 +833,7 @@ class Engine:
                 self._team_sweep(team, member, n, hist, buf, half, dt, cohesion, periodic)
                 if team.barrier():
                     break
-                c0, c1 = team.share(member, n)
-                for i in range(c0, c1):
-                    self._sphere_sum(i, dt, buf, ti.static(not bonds))
+                self._team_sums(team, member, n, dt, buf, ti.static(not bonds))
                 if team.barrier():
                     break
                 if ti.static(bonds):
@@ -847,19 +860,40 @@ class Engine:
     @ti.func
     def _team_sweep(self, team: ti.template(), member, n, hist: ti.template(), buf: ti.template(),
                     half: ti.template(), dt, cohesion: ti.template(), periodic: ti.template()):
-        """Member ``member``'s part of `_pair_sweep` (`_steps_team`): its share of the half
-        list; with blocks, the blocks whose first entry falls in that share (the last member
-        also takes those that start at its end: blocks without pairs at the end of the list)."""
-        c0, c1 = team.share(member, self.nb.n_half[None])
-        if ti.static(self.pair_block == 1):
-            for c in range(c0, c1):
-                self._sweep_entry(c, 0, hist, buf, half, dt, cohesion, periodic)
-        else:
-            last = member == ti.static(team.size - 1)
-            for blk in range(self._blocks(n)):
-                h = self.nb.half_off[blk * ti.static(self.pair_block)]
-                if h >= c0 and (h < c1 or last):
-                    self._sweep_block(blk, n, hist, buf, half, dt, cohesion, periodic)
+        """Member ``member``'s part of `_pair_sweep` (`_steps_team`): the blocks (without
+        blocks, runs of ``CHUNK`` half-list entries) of its share, then those left in the others'
+        (`Team.claim`)."""
+        team.reset_claims(member, SUM_PHASE)   # no member claims sums until the next barrier
+        blocked = ti.static(self.pair_block > 1)
+        count = self._blocks(n) if blocked else (self.nb.n_half[None] + CHUNK - 1) // CHUNK
+        src = 0
+        while src < ti.static(team.size):
+            c = team.claim(member, (member + src) % ti.static(team.size), SWEEP_PHASE, count)
+            if c < 0:
+                src += 1
+            elif ti.static(blocked):
+                self._sweep_block(c, n, hist, buf, half, dt, cohesion, periodic)
+            else:
+                for e in range(c * CHUNK, ti.min((c + 1) * CHUNK, self.nb.n_half[None])):
+                    self._sweep_entry(e, 0, hist, buf, half, dt, cohesion, periodic)
+
+    @ti.func
+    def _team_sums(self, team: ti.template(), member, n, dt, buf: ti.template(),
+                   integrate: ti.template()):
+        """Member ``member``'s part of the spheres' sums (`_sphere_sum`; with ``integrate``,
+        and their integration) in `_steps_team`: the blocks of the pair sweep in its share,
+        then those left in the others' (`Team.claim`)."""
+        team.reset_claims(member, SWEEP_PHASE)   # no member claims in the sweep until its barrier
+        block = ti.static(self.pair_block)
+        src = 0
+        while src < ti.static(team.size):
+            c = team.claim(member, (member + src) % ti.static(team.size), SUM_PHASE,
+                           self._blocks(n))
+            if c < 0:
+                src += 1
+            else:
+                for i in range(c * block, ti.min((c + 1) * block, n)):
+                    self._sphere_sum(i, dt, buf, integrate)
 
     @ti.func
     def _team_bonds(self, team: ti.template(), member, n, dt):

@@ -4,8 +4,11 @@ Taichi parallelises only a kernel's outermost loop and has no barrier. A kernel 
 loop has one iteration per thread (``ti.loop_config(block_dim=1)``, Taichi's CPU pass
 ``make_cpu_multithreading_loop`` off, `kernels.init_taichi`) runs one task per thread for the
 whole launch; its threads ("members") meet at `Team.barrier` between phases of work and each
-takes the same contiguous share of a phase's items (`Team.share`). The barriers of a team of
-one cost nothing.
+takes the same contiguous share of a phase's items (`Team.share`). In the phases of every step,
+a member that has done its share takes the rest of another's from its far end (`Team.claim`),
+so that a thread slowed down (its share's load, or its core taken for a while by other work)
+holds the others up at the barrier by a chunk at most. Which thread computes an item never
+changes its result. The barriers of a team of one cost nothing.
 """
 
 import taichi as ti
@@ -13,6 +16,7 @@ import taichi as ti
 TEAM_SPIN_LIMIT = 1 << 26   # a barrier's spins before the team gives up: several seconds
 TEAM_PAUSE = 16   # local operations between two looks of a spinning thread at the barrier
 ARRIVED, GENERATION, FAILED = 1, 2, 3   # rows of Team.sync
+CLAIMED_PHASES = 2   # phases whose chunks are claimed (`Team.claim`): indices 0 and 1
 
 
 @ti.data_oriented
@@ -34,12 +38,51 @@ class Team:
         self.sync = ti.field(ti.i32, shape=(FAILED + 2, 16))
         self.spin_limit = ti.field(ti.i32, shape=())
         self.spin_limit[None] = TEAM_SPIN_LIMIT
+        # claims[p, m, 0]: chunks of member m's share of phase p taken from its front (the low
+        # 32 bits) and from its back (the high 32 bits), one 64-byte row each: a member's claims
+        # on its own share stay in its core's cache until another member comes to help
+        self.claims = ti.field(ti.i64, shape=(CLAIMED_PHASES, self.size, 8))
 
     @ti.func
     def start(self):
-        """Reset the arrival count and the failure flag (serial code before the team's loop)."""
+        """Reset the arrival count, the failure flag and the claims (serial code before the
+        team's loop)."""
         self.sync[ARRIVED, 0] = 0
         self.sync[FAILED, 0] = 0
+        for p in ti.static(range(CLAIMED_PHASES)):
+            for m in range(self.size):
+                self.claims[p, m, 0] = 0
+
+    @ti.func
+    def reset_claims(self, member, phase: ti.template()):
+        """Member ``member``'s share of claimed phase ``phase`` untouched again, for the next
+        time the phase runs: called between two barriers where no member claims in it."""
+        self.claims[phase, member, 0] = 0
+
+    @ti.func
+    def claim(self, member, source, phase: ti.template(), count):
+        """The next chunk of member ``source``'s share (`share`) of the ``count`` chunks of
+        claimed phase ``phase``, for member ``member``: from the front of its own share, from
+        the back of another's; -1 when that share has none left. One atomic add on the share's
+        claim word decides (a chunk is taken once: the claims of a share are serialised, and
+        each sees the chunks taken from both ends before it)."""
+        k0, k1 = self.share(source, count)
+        step = ti.cast(1, ti.i64)
+        if member != source:
+            step = step << 32
+        old = self.claims[phase, source, 0]
+        if ti.static(self.size > 1):
+            old = ti.atomic_add(self.claims[phase, source, 0], step)
+        else:   # no other member: no lock
+            self.claims[phase, source, 0] = old + step
+        back = old >> 32
+        front = ti.cast(old - (back << 32), ti.i32)
+        out = -1
+        if front + ti.cast(back, ti.i32) < k1 - k0:
+            out = k0 + front
+            if member != source:
+                out = k1 - 1 - ti.cast(back, ti.i32)
+        return out
 
     @ti.func
     def failed(self):

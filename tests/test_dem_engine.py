@@ -355,12 +355,13 @@ def test_a_frozen_sphere_ends_its_contacts(taichi, frozen):
 
 @pytest.mark.parametrize("block", [1, 16])
 def test_each_side_of_a_pair_holds_its_own_results(taichi, block):
-    """After every step each listed pair's two entries agree: for a pair through the buffer
-    (its spheres in two blocks of the sweep), both flagged or neither, and where flagged the
-    higher-indexed side holds exactly minus the other's force; a pair within a block is flagged
-    (2) on its lower side only, the other never. Checked while a dense cloud of beads collides,
-    so contacts begin and end between list builds: blocks of one sphere (every pair buffered)
-    and of 16 (both kinds)."""
+    """After every step each listed pair's two entries agree. A pair within a block of the
+    sweep is flagged (2) on its lower side only, the other never. A pair across two blocks
+    puts its higher side's results through the buffer (flag 1) and its lower side's straight
+    into the lower sphere, flagged 2 while they touch; in blocks of one sphere (every pair
+    buffered, on both sides) both sides are flagged 1 or neither, and the higher side holds
+    exactly minus the other's force. Checked while a dense cloud of beads collides, so contacts
+    begin and end between list builds: blocks of one sphere and of 16 (both kinds)."""
     sim = Simulation(bed(count=150, top=0.015))
     sim.engine.pair_block = block   # before the first step compiles the sweep
     nb = sim.engine.nb
@@ -379,10 +380,11 @@ def test_each_side_of_a_pair_holds_its_own_results(taichi, block):
         within = owner // block == other // block
         flag = buf["touch"][k]
         lower = other > owner
-        assert np.array_equal(flag[~within], flag[m[~within]])
+        across = ~within & lower
+        assert np.array_equal(flag[across], (2 if block > 1 else 1) * flag[m[across]])
         assert set(flag[within & lower]) <= {0, 2} and not flag[within & ~lower].any()
-        assert set(flag[~within]) <= {0, 1}
-        on = np.flatnonzero(flag == 1)
+        assert set(flag[~within & ~lower]) <= {0, 1}
+        on = np.flatnonzero((flag == 1) & lower)   # both sides buffered (blocks of one)
         assert np.array_equal(buf["f"][m[on]], -buf["f"][on])
         for v in (1, 2):
             touching[v] += np.count_nonzero(flag == v)
