@@ -401,3 +401,101 @@ def jkr_reach(R_star, E_star, gamma):
         return 0.0
     a_c = (math.pi * gamma * R_star**2 / (4.0 * E_star)) ** (1.0 / 3.0)
     return 3.0 * a_c * a_c / R_star
+
+
+# ----------------------------------------------------------------------------- lanes of pairs
+# The CPU pair sweep evaluates its contacts LANES at a time: each quantity of a pair is a
+# vector of LANES values (one per pair), each vector of a pair a 3 x LANES matrix (column l:
+# pair l). Element-wise code of that form compiles to the CPU's vector instructions (LLVM's SLP
+# vectoriser), which the pair-at-a-time law does not get: its square roots and divisions then
+# run LANES at once. The lane functions below compute each pair's results by the operations of
+# the one-pair laws above, in the same order, so they give the same bits; a branch of those
+# laws becomes a select between both sides.
+LANES = 4
+
+
+@ti.func
+def lane_dot(A, B):
+    """Per-lane dot product of two 3 x LANES matrices: a LANES vector."""
+    return ti.Vector([(A[0, l] * B[0, l] + A[1, l] * B[1, l]) + A[2, l] * B[2, l]
+                      for l in ti.static(range(LANES))])
+
+
+@ti.func
+def lane_cross(A, B):
+    """Per-lane cross product A x B of two 3 x LANES matrices."""
+    return ti.Matrix([[A[(c + 1) % 3, l] * B[(c + 2) % 3, l] - A[(c + 2) % 3, l] * B[(c + 1) % 3, l]
+                       for l in ti.static(range(LANES))] for c in ti.static(range(3))])
+
+
+@ti.func
+def lane_scale(s, A):
+    """Column l of A times s[l] (s: LANES vector, A: 3 x LANES)."""
+    return ti.Matrix([[s[l] * A[c, l] for l in ti.static(range(LANES))]
+                      for c in ti.static(range(3))])
+
+
+@ti.func
+def lane_select(mask, A, B):
+    """Column l of A where mask[l], else of B."""
+    return ti.Matrix([[ti.select(mask[l], A[c, l], B[c, l]) for l in ti.static(range(LANES))]
+                      for c in ti.static(range(3))])
+
+
+@ti.func
+def hertz_mindlin_lanes(delta, n, v_rel, hist, R_star, m_star, m_slip, E_star, G_star, beta, mu,
+                        dt, clamp_normal):
+    """`hertz_mindlin` for LANES pairs: LANES vectors for its scalars, 3 x LANES matrices for
+    its vectors (``dt`` and ``clamp_normal`` shared). Same returns, in lanes."""
+    sqrt_rd = ti.sqrt(R_star * delta)
+    s_n = 2.0 * E_star * sqrt_rd
+    s_t = 8.0 * G_star * sqrt_rd
+    vn = lane_dot(v_rel, n)
+    vt = v_rel - lane_scale(vn, n)
+    fn_el = (4.0 / 3.0) * E_star * sqrt_rd * delta
+    gamma_n = -2.0 * SQRT_5_6 * beta * ti.sqrt(s_n * m_star)
+    fn = fn_el - gamma_n * vn
+    if clamp_normal:
+        fn = ti.max(fn, 0.0)
+    # `tangential`
+    h = hist - lane_scale(lane_dot(hist, n), n)
+    h += vt * dt
+    gamma = -2.0 * SQRT_5_6 * beta * ti.sqrt(s_t * m_star)
+    # `slip_damping`
+    x = gamma * dt / m_slip
+    factor = _slip_series(x)
+    if (x > SLIP_SERIES_MAX).any():   # unresolved contacts only: exp for those lanes
+        for l in ti.static(range(LANES)):
+            if x[l] > SLIP_SERIES_MAX:
+                factor[l] = (1.0 - ti.exp(-x[l])) / x[l]
+    gamma_t = gamma * factor
+    ft_spring = -lane_scale(s_t, h)
+    ft = ft_spring - lane_scale(gamma_t, vt)
+    ft_limit = mu * ti.abs(fn)
+    spring2 = lane_dot(ft_spring, ft_spring)
+    sliding = spring2 > ft_limit * ft_limit
+    ft = lane_select(sliding, lane_scale(ft_limit / ti.sqrt(spring2), ft_spring), ft)
+    h = lane_select(sliding, lane_scale(-1.0 / s_t, ft), h)
+    return fn, fn_el, ft, h
+
+
+@ti.func
+def rolling_standard_lanes(mu_r, fn, r_i, omega_i, inv_inertia_i, dt):
+    """`rolling_standard` for LANES pairs (omega_i: 3 x LANES)."""
+    w = ti.sqrt(lane_dot(omega_i, omega_i))
+    mag = mu_r * fn * r_i
+    mag = ti.select(inv_inertia_i > 0.0, ti.min(mag, w / (inv_inertia_i * dt)), mag)
+    return lane_scale(ti.select((w > 0.0) & (fn > 0.0), -mag / w, 0.0), omega_i)
+
+
+@ti.func
+def rolling_relative_lanes(mu_r, fn_el, R_star, omega_i, omega_j, n, inv_inertia_i,
+                           inv_inertia_j, dt):
+    """`rolling_relative` for LANES pairs (omega_i, omega_j, n: 3 x LANES)."""
+    w_rel = omega_i - omega_j
+    w_r = w_rel - lane_scale(lane_dot(w_rel, n), n)
+    w = ti.sqrt(lane_dot(w_r, w_r))
+    mag = mu_r * fn_el * R_star
+    inv_sum = inv_inertia_i + inv_inertia_j
+    mag = ti.select(inv_sum > 0.0, ti.min(mag, w / (inv_sum * dt)), mag)
+    return lane_scale(ti.select((w > 0.0) & (fn_el > 0.0), -mag / w, 0.0), w_r)

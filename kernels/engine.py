@@ -76,7 +76,9 @@ import taichi as ti
 
 from kernels import clump as clump_kernels
 from kernels import LOOPS
-from kernels.contact import (hertz_mindlin, jkr_hertz_mindlin, jkr_reach, rolling_relative,
+from kernels.contact import (LANES, hertz_mindlin, hertz_mindlin_lanes, jkr_hertz_mindlin, jkr_reach,
+                             lane_cross, lane_scale, lane_select, rolling_relative, rolling_relative_lanes,
+                             rolling_standard_lanes,
                              rolling_standard, rolling_total)
 from kernels.deck import MAX_PLATES, N_WALL_SLOTS, SLOTS_PER_PLATE, DeckGeometry, plate_contacts
 from kernels.neighbour import Neighbours, _pow2, _serial_scan, min_image
@@ -93,6 +95,30 @@ SWEEP_PHASE, SUM_PHASE = 0, 1   # the team's claimed phases (`Team.claim`)
 CHUNK = 256   # half-list entries per claimed chunk of a sweep without blocks
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
+
+
+@ti.func
+def _lanes_of(f: ti.template(), idx):
+    """LANES values of per-sphere field f at the spheres idx (a LANES vector)."""
+    return ti.Vector([f[idx[l]] for l in ti.static(range(LANES))])
+
+
+@ti.func
+def _lanes_of3(f: ti.template(), idx):
+    """3 x LANES matrix of per-sphere vector field f at the spheres idx (column l: idx[l])."""
+    return ti.Matrix([[f[idx[l]][c] for l in ti.static(range(LANES))] for c in ti.static(range(3))])
+
+
+@ti.func
+def _column(M, l: ti.template()):
+    """Column l of a 3 x LANES matrix: one pair's vector."""
+    return ti.Vector([M[q, l] for q in ti.static(range(3))])
+
+
+@ti.func
+def _table_lanes(f: ti.template(), ma, mb):
+    """LANES values of material-pair table f for the materials ma, mb (LANES vectors)."""
+    return ti.Vector([f[ma[l], mb[l]] for l in ti.static(range(LANES))])
 
 
 @ti.data_oriented
@@ -338,6 +364,52 @@ class Engine:
         return fn * n + ft, ta, tb, qa, qb, h
 
     @ti.func
+    def _pair_lanes(self, a, b, d, dt, hk):
+        """`_pair` for LANES pairs at once (`kernels.contact`, "lanes of pairs"): a, b are
+        LANES vectors of sphere indices, d and hk 3 x LANES matrices (column l: pair l); the same
+        results in lanes, bit for bit."""
+        s = self.state
+        ra, rb = _lanes_of(s.radius, a), _lanes_of(s.radius, b)
+        rsum = ra + rb
+        dist = ti.sqrt(ti.Vector([(d[0, l] * d[0, l] + d[1, l] * d[1, l]) + d[2, l] * d[2, l]
+                                  for l in ti.static(range(LANES))]))
+        delta = rsum - dist
+        n = lane_scale(1.0 / dist, d)
+        ca = ra - 0.5 * delta
+        cb = rb - 0.5 * delta
+        wa, wb = _lanes_of3(s.omega, a), _lanes_of3(s.omega, b)
+        va, vb = _lanes_of3(s.vel, a), _lanes_of3(s.vel, b)
+        v_rel = (va - lane_scale(ca, lane_cross(wa, n))) - (vb + lane_scale(cb, lane_cross(wb, n)))
+        ma, mb = _lanes_of(s.mat, a), _lanes_of(s.mat, b)
+        ima, imb = _lanes_of(s.inv_mass, a), _lanes_of(s.inv_mass, b)
+        iia, iib = _lanes_of(s.inv_inertia, a), _lanes_of(s.inv_inertia, b)
+        r_star = ra * rb / rsum
+        m_star = 1.0 / (ima + imb)
+        m_slip = 1.0 / (ima + imb + ca * ca * iia + cb * cb * iib)   # `_slip_mass`
+        fn, fn_el, ft, h = hertz_mindlin_lanes(delta, n, v_rel, hk, r_star, m_star, m_slip,
+                                               _table_lanes(s.E_star, ma, mb), _table_lanes(s.G_star, ma, mb),
+                                               _table_lanes(s.beta, ma, mb), _table_lanes(s.mu, ma, mb), dt,
+                                               self.opt_clamp[None])
+        # `_torques`
+        mur = _table_lanes(s.mu_r, ma, mb)
+        nxf = lane_cross(n, ft)
+        ta = lane_scale(-ca, nxf)
+        tb = lane_scale(-cb, nxf)
+        qa = ti.Matrix.zero(ti.f64, 3, LANES)
+        qb = ti.Matrix.zero(ti.f64, 3, LANES)
+        if self.opt_rolling_rel[None]:
+            tr = rolling_relative_lanes(mur, fn_el, r_star, wa, wb, n, iia, iib, dt)
+            qa = tr
+            qb = -tr
+        else:
+            qa = rolling_standard_lanes(mur, fn, ca, wa, iia, dt)
+            qb = rolling_standard_lanes(mur, fn, cb, wb, iib, dt)
+        rolls = mur > 0.0
+        zero = ti.Matrix.zero(ti.f64, 3, LANES)
+        return (lane_scale(fn, n) + ft, ta, tb, lane_select(rolls, qa, zero),
+                lane_select(rolls, qb, zero), h)
+
+    @ti.func
     def _slip_mass(self, a, b, ca, cb):
         """Effective mass of a contact's tangential slip [kg]: 1/m_slip = 1/m_a + 1/m_b
         + c_a^2/I_a + c_b^2/I_b (each sphere translates and turns)."""
@@ -475,67 +547,138 @@ class Engine:
     def _sweep_block(self, blk, n, hist: ti.template(), buf: ti.template(), half: ti.template(),
                      dt, cohesion: ti.template(), periodic: ti.template()):
         """Block blk of `_pair_sweep`: the half-list entries of its spheres (contiguous: the half
-        list is in sphere order)."""
+        list is in sphere order), in one flat loop (a loop per sphere, 2 to 3 entries each, and
+        its sphere's data read once were 13 % slower). Without cohesion the pairs in reach go to
+        the contact law ``LANES`` at a time (`_pair_lanes`), then each to its sums in list
+        order, as one at a time."""
         i0 = blk * ti.static(self.pair_block)
         i1 = ti.min(i0 + ti.static(self.pair_block), n)
-        # one flat loop over the block's entries: a loop per sphere (2 to 3 entries each) and
-        # its sphere's data read once were 13 % slower
-        for c in range(self.nb.half_off[i0], self.nb.half_off[i1]):
-            self._sweep_entry(c, i1, hist, buf, half, dt, cohesion, periodic)
+        e0 = self.nb.half_off[i0]
+        e1 = self.nb.half_off[i1]
+        if ti.static(cohesion):
+            for c in range(e0, e1):
+                self._sweep_entry(c, i1, hist, buf, half, dt, cohesion, periodic)
+        else:
+            # the entries in reach, listed without a branch in the block's own stretch of
+            # ``half.near``, then through the law LANES at a time
+            held = e0
+            for c in range(e0, e1):
+                half[held].near = c
+                held += self._entry_in_reach(c, hist, buf, half, cohesion, periodic)
+            for q in range((held - e0 + LANES - 1) // LANES):
+                g = e0 + q * LANES
+                slots = ti.Vector([half[ti.min(g + l, held - 1)].near
+                                   for l in ti.static(range(LANES))])
+                self._lanes_step(slots, ti.min(held - g, LANES), i1, hist, buf, half, dt,
+                                 periodic)
 
     @ti.func
-    def _sweep_entry(self, c, end, hist: ti.template(), buf: ti.template(), half: ti.template(),
-                     dt, cohesion: ti.template(), periodic: ti.template()):
-        """Entry c of the half list: the pair's step of `_pair_sweep`; ``end`` is the end of
-        the block of its sphere a (a pair with b < end lies within the block)."""
+    def _separation(self, a, b, periodic: ti.template()):
+        """x_a - x_b [m], the nearest image across a periodic width."""
+        d = self.state.pos[a] - self.state.pos[b]
+        if ti.static(periodic):
+            d = min_image(d, self.nb.period_f[None], self.nb.inv_period_f[None])
+        return d
+
+    @ti.func
+    def _entry_in_reach(self, c, hist: ti.template(), buf: ti.template(), half: ti.template(),
+                        cohesion: ti.template(), periodic: ti.template()):
+        """1 if the pair of half-list entry c acts in this step: both spheres alive and
+        overlapping (for the JKR law, within its reach); else 0, and a contact it had ends (its
+        flags and history reset: a history is nonzero only where ``touch`` is set, after the
+        last step or by the list build, so a pair apart reads nothing else)."""
         s = self.state
         k = half[c].k
         a = half[c].i
         b = half[c].j
-        near = False
+        near = 0
         if s.alive[a]:
-            d = s.pos[a] - s.pos[b]   # x_a - x_b [m], the nearest image across a periodic width
-            if ti.static(periodic):
-                d = min_image(d, self.nb.period_f[None], self.nb.inv_period_f[None])
-            reach = s.radius[a] + s.radius[b]   # overlapping, or for the JKR law within reach
+            d = self._separation(a, b, periodic)
+            reach = s.radius[a] + s.radius[b]
             if ti.static(cohesion):
                 reach += self.reach_f[None]
             if d.dot(d) < reach * reach and s.alive[b]:
-                near = True
-                hk = hist[k]
-                # some material pair is cohesive: the JKR law for all (a compile-time choice)
-                pair = ti.static(self._pair_jkr if cohesion else self._pair)
-                fa, ta, tb, qa, qb, h = pair(a, b, d, dt, hk)
-                if (h != hk).any():
-                    hist[k] = h
-                touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
-                                or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
-                # the reaction on b is -fa (negation is exact)
-                if ti.static(self.pair_block > 1):
-                    # a lies in this block: its side goes straight into its sums, and so does
-                    # b's if b lies in it too; else b's side waits in b's entry for its gather
-                    buf[k].touch = 2 * touch
-                    if touch:
-                        self._add_to_sums(a, fa, ta, qa)
-                    if b < end:
-                        if touch:
-                            self._add_to_sums(b, -fa, tb, qb)
-                    else:
-                        m = buf[k].mirror
-                        buf[m].touch = touch
-                        if touch:
-                            self._buffer(b, m, -fa, tb, qb, buf)
-                else:
-                    m = buf[k].mirror
-                    buf[k].touch = touch
-                    buf[m].touch = touch
-                    if touch:
-                        self._buffer(a, k, fa, ta, qa, buf)
-                        self._buffer(b, m, -fa, tb, qb, buf)
+                near = 1
         if not near and buf[k].touch:
             buf[k].touch = 0
             buf[buf[k].mirror].touch = 0
             hist[k] = ti.Vector([0.0, 0.0, 0.0])
+        return near
+
+    @ti.func
+    def _sweep_entry(self, c, end, hist: ti.template(), buf: ti.template(), half: ti.template(),
+                     dt, cohesion: ti.template(), periodic: ti.template()):
+        """Entry c of the half list, one pair at a time: the pair's step of `_pair_sweep`;
+        ``end`` is the end of the block of its sphere a (a pair with b < end lies within the
+        block)."""
+        if self._entry_in_reach(c, hist, buf, half, cohesion, periodic):
+            k = half[c].k
+            a = half[c].i
+            b = half[c].j
+            hk = hist[k]
+            # some material pair is cohesive: the JKR law for all (a compile-time choice)
+            pair = ti.static(self._pair_jkr if cohesion else self._pair)
+            fa, ta, tb, qa, qb, h = pair(a, b, self._separation(a, b, periodic), dt, hk)
+            self._pair_results(k, a, b, end, fa, ta, tb, qa, qb, hk, h, hist, buf)
+
+    @ti.func
+    def _lanes_step(self, slots, held, end, hist: ti.template(), buf: ti.template(),
+                    half: ti.template(), dt, periodic: ti.template()):
+        """The pairs of the half-list entries ``slots[:held]`` (in reach; ``end``: the end of
+        their block), through the law LANES at a time (`_pair_lanes`; the lanes past ``held``
+        repeat the first pair and are dropped), then each to its sums in turn
+        (`_pair_results`)."""
+        c = ti.Vector([ti.select(l < held, slots[l], slots[0]) for l in ti.static(range(LANES))])
+        k = ti.Vector([half[c[l]].k for l in ti.static(range(LANES))])
+        a = ti.Vector([half[c[l]].i for l in ti.static(range(LANES))])
+        b = ti.Vector([half[c[l]].j for l in ti.static(range(LANES))])
+        d = ti.Matrix.zero(ti.f64, 3, LANES)
+        hk = ti.Matrix.zero(ti.f64, 3, LANES)
+        for l in ti.static(range(LANES)):
+            dl = self._separation(a[l], b[l], periodic)
+            hl = hist[k[l]]
+            for q in ti.static(range(3)):
+                d[q, l] = dl[q]
+                hk[q, l] = hl[q]
+        fa, ta, tb, qa, qb, h = self._pair_lanes(a, b, d, dt, hk)
+        for l in ti.static(range(LANES)):
+            if l < held:
+                self._pair_results(k[l], a[l], b[l], end, _column(fa, l), _column(ta, l),
+                                   _column(tb, l), _column(qa, l), _column(qb, l),
+                                   _column(hk, l), _column(h, l), hist, buf)
+
+    @ti.func
+    def _pair_results(self, k, a, b, end, fa, ta, tb, qa, qb, hk, h, hist: ti.template(),
+                      buf: ti.template()):
+        """The results of the pair of half-list entry k (a -> b, b < end: within a's block):
+        the new history h (was hk), the flags, and each side's force, torque and rolling torque
+        into its sums or its buffer entry (`_pair_sweep`)."""
+        if (h != hk).any():
+            hist[k] = h
+        touch = ti.cast((fa != 0.0).any() or (ta != 0.0).any() or (tb != 0.0).any()
+                        or (qa != 0.0).any() or (qb != 0.0).any(), ti.i32)
+        # the reaction on b is -fa (negation is exact)
+        if ti.static(self.pair_block > 1):
+            # a lies in this block: its side goes straight into its sums, and so does b's if
+            # b lies in it too; else b's side waits in b's entry for its gather
+            buf[k].touch = 2 * touch
+            if touch:
+                self._add_to_sums(a, fa, ta, qa)
+            if b < end:
+                if touch:
+                    self._add_to_sums(b, -fa, tb, qb)
+            else:
+                m = buf[k].mirror
+                buf[m].touch = touch
+                if touch:
+                    self._buffer(b, m, -fa, tb, qb, buf)
+        else:
+            m = buf[k].mirror
+            buf[k].touch = touch
+            buf[m].touch = touch
+            if touch:
+                self._buffer(a, k, fa, ta, qa, buf)
+                self._buffer(b, m, -fa, tb, qb, buf)
 
     @ti.func
     def _buffer(self, i, k, f, t, q, buf: ti.template()):

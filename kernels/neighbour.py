@@ -464,8 +464,9 @@ class Neighbours:
         # the half list: positions c < n_half hold one entry k (i -> j, j > i) of each pair, its
         # spheres i and j, so the step visits each pair once in one flat loop, without testing
         # j > i entry by entry (a branch that mispredicts about half the time), and reads j
-        # without the entry (a dependent load fewer before j's position)
-        self.half = ti.Struct.field({"k": ti.i32, "i": ti.i32, "j": ti.i32},
+        # without the entry (a dependent load fewer before j's position); ``near`` is the pair
+        # sweep's scratch: the positions in reach, listed in each block's own stretch
+        self.half = ti.Struct.field({"k": ti.i32, "i": ti.i32, "j": ti.i32, "near": ti.i32},
                                     shape=pair_capacity, layout=ti.Layout.SOA)
         self.old_nbr = ti.field(ti.i32, shape=pair_capacity)
         self.old_hist = ti.Vector.field(3, ti.f64, shape=pair_capacity)

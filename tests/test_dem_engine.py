@@ -761,3 +761,82 @@ def test_team_of_threads_with_a_period_and_cohesion():
     assert np.abs(one[1]).max() > 0.1   # moving spheres, not a frozen slab
     for x, y, z in zip(one, team, per_step):
         assert np.array_equal(x, y) and np.array_equal(y, z)
+
+
+@pytest.mark.parametrize("relative, clamp", [(False, False), (True, False), (False, True)])
+def test_law_in_lanes_gives_the_bits_of_the_one_pair_law(taichi, relative, clamp):
+    """The sweep's law for LANES pairs at once (`Engine._pair_lanes`) against the one-pair law
+    (`Engine._pair`) on 64 random overlapping pairs of two materials (one without rolling
+    friction), random velocities, spins and shear histories: sticking and sliding contacts,
+    slip damping by its series and, for the stiff pairs of light spheres, by exp; standard and
+    relative rolling friction; with and without the clamped normal force. Every result is the
+    same, bit for bit."""
+    import taichi as ti
+    from kernels.contact import LANES, SLIP_SERIES_MAX
+    from kernels.engine import Engine
+
+    rng = np.random.default_rng(7)
+    n, pairs = 128, 64
+    radius = rng.uniform(0.001, 0.004, n)
+    pos = rng.uniform(-0.01, 0.01, (n, 3))
+    a, b = np.arange(0, n, 2), np.arange(1, n, 2)
+    u = rng.normal(size=(pairs, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    gap = (radius[a] + radius[b]) * rng.uniform(0.95, 0.9999, pairs)
+    pos[b] = pos[a] - u * gap[:, None]
+    inv_mass = rng.uniform(10.0, 2e4, n)
+    inv_mass[b[:8]] = 1e7   # light spheres: the slip damping beyond the series
+    mat = rng.integers(0, 2, n)
+    G = np.array([[4e6, 1e7], [1e7, 8e7]])
+    eng = Engine(n, lo=[-0.05] * 3, hi=[0.05] * 3, max_radius=0.004, skin=0.0005,
+                 clamp_normal_force=clamp, rolling_model="relative" if relative else "standard")
+    eng.state.set_pair_table(np.array([[1e7, 3e7], [3e7, 2e8]]), G,
+                             np.full((2, 2), -0.3), np.array([[0.5, 0.3], [0.3, 0.2]]),
+                             np.array([[0.02, 0.0], [0.0, 0.05]]))
+    eng.set_particles(pos=pos, vel=rng.normal(0, 0.5, (n, 3)), omega=rng.normal(0, 200, (n, 3)),
+                      radius=radius, inv_mass=inv_mass, inv_inertia=inv_mass * 1e5, mat=mat)
+    hist = ti.Vector.field(3, ti.f64, shape=pairs)
+    hist.from_numpy(rng.normal(0, 2e-5, (pairs, 3)))
+    dt = 1e-6
+    one = ti.Vector.field(3, ti.f64, shape=(6, pairs))
+    lanes = ti.Vector.field(3, ti.f64, shape=(6, pairs))
+
+    @ti.kernel
+    def run():
+        s = eng.state
+        for p in range(pairs):
+            d = s.pos[2 * p] - s.pos[2 * p + 1]
+            out = eng._pair(2 * p, 2 * p + 1, d, dt, hist[p])
+            for r in ti.static(range(6)):
+                one[r, p] = out[r]
+        for g in range(pairs // LANES):
+            ia = ti.Vector([2 * (g * LANES + l) for l in ti.static(range(LANES))])
+            ib = ia + 1
+            d = ti.Matrix.zero(ti.f64, 3, LANES)
+            hk = ti.Matrix.zero(ti.f64, 3, LANES)
+            for l in ti.static(range(LANES)):
+                dl = s.pos[ia[l]] - s.pos[ib[l]]
+                for q in ti.static(range(3)):
+                    d[q, l] = dl[q]
+                    hk[q, l] = hist[g * LANES + l][q]
+            out = eng._pair_lanes(ia, ib, d, dt, hk)
+            for r in ti.static(range(6)):
+                for l in ti.static(range(LANES)):
+                    lanes[r, g * LANES + l] = ti.Vector([out[r][q, l] for q in ti.static(range(3))])
+
+    run()
+    got, want = lanes.to_numpy(), one.to_numpy()
+    assert np.array_equal(got, want)
+    # the cases are there: rolling torques and pairs without, and slip damping by its series
+    # and by exp (x = gamma_t dt / m_slip, `slip_damping`, from the pairs' data)
+    delta = radius[a] + radius[b] - gap
+    r_star = radius[a] * radius[b] / (radius[a] + radius[b])
+    m_star = 1.0 / (inv_mass[a] + inv_mass[b])
+    ca, cb = radius[a] - 0.5 * delta, radius[b] - 0.5 * delta
+    inv_slip = inv_mass[a] + inv_mass[b] + 1e5 * (ca * ca * inv_mass[a] + cb * cb * inv_mass[b])
+    s_t = 8.0 * G[mat[a], mat[b]] * np.sqrt(r_star * delta)
+    x = 2.0 * np.sqrt(5.0 / 6.0) * 0.3 * np.sqrt(s_t * m_star) * dt * inv_slip
+    assert np.count_nonzero(x > SLIP_SERIES_MAX) > 0 and np.count_nonzero(x <= SLIP_SERIES_MAX) > 0
+    rolling = np.linalg.norm(want[3], axis=1) > 0
+    assert 8 < np.count_nonzero(rolling) < pairs - 8   # mu_r = 0 for the pairs of two materials
+    assert np.count_nonzero(np.linalg.norm(want[0], axis=1) > 0.0) > pairs // 2
