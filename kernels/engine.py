@@ -76,10 +76,10 @@ import taichi as ti
 
 from kernels import clump as clump_kernels
 from kernels import LOOPS
-from kernels.contact import (LANES, hertz_mindlin, hertz_mindlin_lanes, jkr_hertz_mindlin, jkr_reach,
-                             lane_cross, lane_scale, lane_select, rolling_relative, rolling_relative_lanes,
-                             rolling_standard_lanes,
-                             rolling_standard, rolling_total)
+from kernels.contact import (LANES, hertz_mindlin, hertz_mindlin_lanes, jkr_hertz_mindlin,
+                             jkr_reach, lane_cross, lane_scale, lane_select, rolling_relative,
+                             rolling_relative_lanes, rolling_standard, rolling_standard_lanes,
+                             rolling_total)
 from kernels.deck import MAX_PLATES, N_WALL_SLOTS, SLOTS_PER_PLATE, DeckGeometry, plate_contacts
 from kernels.neighbour import Neighbours, _pow2, _serial_scan, min_image
 from kernels.state import SPHERE_FIELDS, State
@@ -96,7 +96,6 @@ CHUNK = 256   # half-list entries per claimed chunk of a sweep without blocks
 _FIELD_NAMES = tuple(SPHERE_FIELDS)
 
 
-
 @ti.func
 def _lanes_of(f: ti.template(), idx):
     """LANES values of per-sphere field f at the spheres idx (a LANES vector)."""
@@ -106,7 +105,8 @@ def _lanes_of(f: ti.template(), idx):
 @ti.func
 def _lanes_of3(f: ti.template(), idx):
     """3 x LANES matrix of per-sphere vector field f at the spheres idx (column l: idx[l])."""
-    return ti.Matrix([[f[idx[l]][c] for l in ti.static(range(LANES))] for c in ti.static(range(3))])
+    return ti.Matrix([[f[idx[l]][c] for l in ti.static(range(LANES))]
+                      for c in ti.static(range(3))])
 
 
 @ti.func
@@ -386,10 +386,10 @@ class Engine:
         r_star = ra * rb / rsum
         m_star = 1.0 / (ima + imb)
         m_slip = 1.0 / (ima + imb + ca * ca * iia + cb * cb * iib)   # `_slip_mass`
-        fn, fn_el, ft, h = hertz_mindlin_lanes(delta, n, v_rel, hk, r_star, m_star, m_slip,
-                                               _table_lanes(s.E_star, ma, mb), _table_lanes(s.G_star, ma, mb),
-                                               _table_lanes(s.beta, ma, mb), _table_lanes(s.mu, ma, mb), dt,
-                                               self.opt_clamp[None])
+        fn, fn_el, ft, h = hertz_mindlin_lanes(
+            delta, n, v_rel, hk, r_star, m_star, m_slip, _table_lanes(s.E_star, ma, mb),
+            _table_lanes(s.G_star, ma, mb), _table_lanes(s.beta, ma, mb),
+            _table_lanes(s.mu, ma, mb), dt, self.opt_clamp[None])
         # `_torques`
         mur = _table_lanes(s.mu_r, ma, mb)
         nxf = lane_cross(n, ft)
@@ -526,8 +526,8 @@ class Engine:
         history goes into ``hist``; ``touch`` of entry k is 2 while a's results went straight
         into its sums (then it is the history flag alone). A pair out of reach reads nothing
         but its flag: a history is nonzero only where ``touch`` is set (after the last step, or
-        by the list build), so only there is it reset. A pair acts only while both spheres are alive: the
-        contacts of a sphere that has left the domain end with the step it left in.
+        by the list build), so only there is it reset. A pair acts only while both spheres are
+        alive: the contacts of a sphere that has left the domain end with the step it left in.
 
         The blocks are fixed by the sphere indices, never by the thread count: each sphere's sums
         are made in the same order, so the same bits, on any number of threads."""
@@ -626,12 +626,11 @@ class Engine:
                     half: ti.template(), dt, periodic: ti.template()):
         """The pairs of the half-list entries ``slots[:held]`` (in reach; ``end``: the end of
         their block), through the law LANES at a time (`_pair_lanes`; the lanes past ``held``
-        repeat the first pair and are dropped), then each to its sums in turn
+        repeat another pair of the group and are dropped), then each to its sums in turn
         (`_pair_results`)."""
-        c = ti.Vector([ti.select(l < held, slots[l], slots[0]) for l in ti.static(range(LANES))])
-        k = ti.Vector([half[c[l]].k for l in ti.static(range(LANES))])
-        a = ti.Vector([half[c[l]].i for l in ti.static(range(LANES))])
-        b = ti.Vector([half[c[l]].j for l in ti.static(range(LANES))])
+        k = ti.Vector([half[slots[l]].k for l in ti.static(range(LANES))])
+        a = ti.Vector([half[slots[l]].i for l in ti.static(range(LANES))])
+        b = ti.Vector([half[slots[l]].j for l in ti.static(range(LANES))])
         d = ti.Matrix.zero(ti.f64, 3, LANES)
         hk = ti.Matrix.zero(ti.f64, 3, LANES)
         for l in ti.static(range(LANES)):
@@ -939,8 +938,9 @@ class Engine:
         launch. Each thread takes its share (`Team.share`) of each step's phases (the pair
         sweep and the spheres' sums, then what is left of the others' shares, `Team.claim`;
         with fibres the bonds of each colour, then the spheres' integration; with clumps the
-        clumps), with a barrier after each: a phase reads what the one before wrote. Each pair, sphere, bond and clump is computed by one thread, in
-        the order of `_step`: the same results, bit for bit. Bonds of frozen spheres are cut
+        clumps), with a barrier after each: a phase reads what the one before wrote. Each
+        pair, sphere, bond and clump is computed by one thread, in the order of `_step`: the
+        same results, bit for bit. Bonds of frozen spheres are cut
         by one thread, in bond order (`kernels.bodies.BodySteps.cut_frozen`). The launch ends
         after a step that broke a bond (the host splits the fibre).
 
