@@ -561,15 +561,16 @@ class Engine:
         else:
             # the entries in reach, listed without a branch in the block's own stretch of
             # ``half.near``, then through the law LANES at a time
-            held = e0
+            listed = e0   # the end of the list
             for c in range(e0, e1):
-                half[held].near = c
-                held += self._entry_in_reach(c, hist, buf, half, cohesion, periodic)
-            for q in range((held - e0 + LANES - 1) // LANES):
+                half[listed].near = c
+                near, _ = self._entry_in_reach(c, hist, buf, half, cohesion, periodic)
+                listed += near
+            for q in range((listed - e0 + LANES - 1) // LANES):
                 g = e0 + q * LANES
-                slots = ti.Vector([half[ti.min(g + l, held - 1)].near
+                slots = ti.Vector([half[ti.min(g + l, listed - 1)].near
                                    for l in ti.static(range(LANES))])
-                self._lanes_step(slots, ti.min(held - g, LANES), i1, hist, buf, half, dt,
+                self._lanes_step(slots, ti.min(listed - g, LANES), i1, hist, buf, half, dt,
                                  periodic)
 
     @ti.func
@@ -583,15 +584,16 @@ class Engine:
     @ti.func
     def _entry_in_reach(self, c, hist: ti.template(), buf: ti.template(), half: ti.template(),
                         cohesion: ti.template(), periodic: ti.template()):
-        """1 if the pair of half-list entry c acts in this step: both spheres alive and
-        overlapping (for the JKR law, within its reach); else 0, and a contact it had ends (its
-        flags and history reset: a history is nonzero only where ``touch`` is set, after the
-        last step or by the list build, so a pair apart reads nothing else)."""
+        """(1, x_a - x_b) if the pair of half-list entry c acts in this step: both spheres
+        alive and overlapping (for the JKR law, within its reach); else 0, and a contact it had
+        ends (its flags and history reset: a history is nonzero only where ``touch`` is set,
+        after the last step or by the list build, so a pair apart reads nothing else)."""
         s = self.state
         k = half[c].k
         a = half[c].i
         b = half[c].j
         near = 0
+        d = ti.Vector([0.0, 0.0, 0.0])
         if s.alive[a]:
             d = self._separation(a, b, periodic)
             reach = s.radius[a] + s.radius[b]
@@ -603,7 +605,7 @@ class Engine:
             buf[k].touch = 0
             buf[buf[k].mirror].touch = 0
             hist[k] = ti.Vector([0.0, 0.0, 0.0])
-        return near
+        return near, d
 
     @ti.func
     def _sweep_entry(self, c, end, hist: ti.template(), buf: ti.template(), half: ti.template(),
@@ -611,21 +613,22 @@ class Engine:
         """Entry c of the half list, one pair at a time: the pair's step of `_pair_sweep`;
         ``end`` is the end of the block of its sphere a (a pair with b < end lies within the
         block)."""
-        if self._entry_in_reach(c, hist, buf, half, cohesion, periodic):
+        near, d = self._entry_in_reach(c, hist, buf, half, cohesion, periodic)
+        if near:
             k = half[c].k
             a = half[c].i
             b = half[c].j
             hk = hist[k]
             # some material pair is cohesive: the JKR law for all (a compile-time choice)
             pair = ti.static(self._pair_jkr if cohesion else self._pair)
-            fa, ta, tb, qa, qb, h = pair(a, b, self._separation(a, b, periodic), dt, hk)
+            fa, ta, tb, qa, qb, h = pair(a, b, d, dt, hk)
             self._pair_results(k, a, b, end, fa, ta, tb, qa, qb, hk, h, hist, buf)
 
     @ti.func
-    def _lanes_step(self, slots, held, end, hist: ti.template(), buf: ti.template(),
+    def _lanes_step(self, slots, valid, end, hist: ti.template(), buf: ti.template(),
                     half: ti.template(), dt, periodic: ti.template()):
-        """The pairs of the half-list entries ``slots[:held]`` (in reach; ``end``: the end of
-        their block), through the law LANES at a time (`_pair_lanes`; the lanes past ``held``
+        """The pairs of the half-list entries ``slots[:valid]`` (in reach; ``end``: the end of
+        their block), through the law LANES at a time (`_pair_lanes`; the lanes past ``valid``
         repeat another pair of the group and are dropped), then each to its sums in turn
         (`_pair_results`)."""
         k = ti.Vector([half[slots[l]].k for l in ti.static(range(LANES))])
@@ -641,7 +644,7 @@ class Engine:
                 hk[q, l] = hl[q]
         fa, ta, tb, qa, qb, h = self._pair_lanes(a, b, d, dt, hk)
         for l in ti.static(range(LANES)):
-            if l < held:
+            if l < valid:
                 self._pair_results(k[l], a[l], b[l], end, _column(fa, l), _column(ta, l),
                                    _column(tb, l), _column(qa, l), _column(qb, l),
                                    _column(hk, l), _column(h, l), hist, buf)
