@@ -395,8 +395,9 @@ class Engine:
         nxf = lane_cross(n, ft)
         ta = lane_scale(-ca, nxf)
         tb = lane_scale(-cb, nxf)
-        qa = ti.Matrix.zero(ti.f64, 3, LANES)
-        qb = ti.Matrix.zero(ti.f64, 3, LANES)
+        zero = ti.Matrix.zero(ti.f64, 3, LANES)
+        qa = zero
+        qb = zero
         if self.opt_rolling_rel[None]:
             tr = rolling_relative_lanes(mur, fn_el, r_star, wa, wb, n, iia, iib, dt)
             qa = tr
@@ -405,7 +406,6 @@ class Engine:
             qa = rolling_standard_lanes(mur, fn, ca, wa, iia, dt)
             qb = rolling_standard_lanes(mur, fn, cb, wb, iib, dt)
         rolls = mur > 0.0
-        zero = ti.Matrix.zero(ti.f64, 3, LANES)
         return (lane_scale(fn, n) + ft, ta, tb, lane_select(rolls, qa, zero),
                 lane_select(rolls, qb, zero), h)
 
